@@ -1,0 +1,82 @@
+"""The `replica` command line: `serve`, `bench <suite>`, `robot-sim`.
+
+Each command lives in its own module with `configure(parser)` and `run(args) -> int`, imported
+only when that command runs, so `replica --help` stays fast and light.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from mapping.errors import ReplicaError
+
+# command -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "serve": ("server.commands.serve", "run the REST API, the operator UI and the control loop"),
+    "robot-sim": ("server.commands.robot_sim", "simulate arms behind Zenoh (a robot-side peer)"),
+}
+
+# bench suite -> (module, one-line help)
+BENCHES: dict[str, tuple[str, str]] = {
+    "mapping": ("server.bench.mapping", "fit/eval accuracy and speed on the paper's protocols"),
+    "api": ("server.bench.api", "REST latency and throughput against a live server"),
+    "replicate": ("server.bench.replicate", "Experiment 1 replayed in the twin, per method"),
+    "zenoh": ("server.bench.zenoh", "command-to-state round trip over Zenoh"),
+    "capture": ("server.bench.capture", "AprilTag detection time and keypoint accuracy"),
+}
+
+
+def _add_lazy(sub: argparse._SubParsersAction, name: str, module: str, help_: str) -> None:
+    parser = sub.add_parser(name, help=help_, description=help_)
+    # Flags are added only for the command actually run (see build_parser), keeping
+    # `replica --help` cheap; `replica <cmd> --help` imports that one module.
+    parser.set_defaults(_module=module)
+
+
+def build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="replica",
+        description="replica: teleoperation server for real-time motion replication.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_) in COMMANDS.items():
+        if argv[:1] == [name]:
+            p = sub.add_parser(name, help=help_, description=help_)
+            importlib.import_module(module).configure(p)
+            p.set_defaults(_module=module)
+        else:
+            _add_lazy(sub, name, module, help_)
+    bench = sub.add_parser("bench", help="run a benchmark suite", description="benchmarks")
+    bench_sub = bench.add_subparsers(dest="suite", metavar="SUITE")
+    for name, (module, help_) in BENCHES.items():
+        if list(argv[:2]) == ["bench", name]:
+            p = bench_sub.add_parser(name, help=help_, description=help_)
+            importlib.import_module(module).configure(p)
+            p.set_defaults(_module=module)
+        else:
+            _add_lazy(bench_sub, name, module, help_)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(argv)
+    args = parser.parse_args(argv)
+    module = getattr(args, "_module", None)
+    if module is None:
+        parser.print_help()
+        return 0 if not argv else 2
+    try:
+        return int(importlib.import_module(module).run(args) or 0)
+    except ReplicaError as exc:
+        print(f"replica: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

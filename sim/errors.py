@@ -1,0 +1,13 @@
+"""Errors of the simulation / control package."""
+
+from __future__ import annotations
+
+from mapping.errors import ReplicaError
+
+
+class SimError(ReplicaError):
+    """Base of the errors raised by `sim`."""
+
+
+class BackendError(SimError):
+    """A robot backend cannot do what was asked (unknown robot, wrong command length, closed)."""

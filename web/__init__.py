@@ -1,0 +1,3 @@
+"""The Viser operator UI."""
+
+__all__: list[str] = []
