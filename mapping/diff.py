@@ -1,0 +1,67 @@
+"""DIFF: the conventional diffeomorphism of Gao et al. (eqs. (2)-(5), Algorithm 1 without the
+orbital rotation)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from mapping import validate
+from mapping._compose import compose
+from mapping._report import step_map_report
+from mapping.steps import StepMap
+
+MIN_KEYPOINTS = 1
+
+#: Safety factor of the diffeomorphism bound (Gao et al.'s code uses 0.6; the paper gives none).
+DEFAULT_MU = 0.6
+
+
+def check_common_options(tol_m, max_iterations, mu, tol_rad, backtrack) -> tuple:
+    return (
+        validate.positive("tol_m", tol_m),
+        validate.count("max_iterations", max_iterations, minimum=0),
+        validate.positive("mu", mu, upper=1.0),
+        validate.positive("tol_rad", tol_rad),
+        validate.flag("backtrack", backtrack),
+    )
+
+
+def fit_diff(
+    src: np.ndarray,
+    dst: np.ndarray,
+    src_wxyz: np.ndarray | None,
+    dst_wxyz: np.ndarray | None,
+    *,
+    tol_m: float = 0.005,
+    max_iterations: int = 100,
+    mu: float = DEFAULT_MU,
+    tol_rad: float = 0.01,
+    backtrack: bool = True,
+) -> StepMap:
+    """Fit DIFF.
+
+    Options: `tol_m` [m] stop when eq. (F_position) (mean keypoint error) is below it;
+    `max_iterations` the most RBF compositions (J_max); `mu` in (0, 1) the safety factor of
+    the bound `rho < mu e^(1/2) / (sqrt(2) |v|)` (each step has det J >= 1 - mu); `tol_rad`
+    [rad] orientation stopping tolerance on the mean rotation angle error; `backtrack` halve v
+    when no admissible step lowers the error (False: stop there).
+    """
+    t0 = time.perf_counter()
+    tol_m, max_iterations, mu, tol_rad, backtrack = check_common_options(
+        tol_m, max_iterations, mu, tol_rad, backtrack
+    )
+    res = compose(
+        src, dst, src_wxyz, dst_wxyz, tol_m=tol_m, max_iterations=max_iterations, mu=mu,
+        rotation=False, tol_rad=tol_rad, backtrack=backtrack,
+    )
+    m = StepMap(
+        method="diff", src=src, dst=dst, report=None, steps=res.steps,
+        has_orientation=src_wxyz is not None,
+    )
+    m.report = step_map_report(
+        m, "diff", res, dst, src_wxyz, dst_wxyz, tol_m, tol_rad, t0,
+        details={"mu": mu, "backtracked_steps": res.n_backtracked},
+    )
+    return m

@@ -1,0 +1,62 @@
+"""R-DIFF: Rotation Extended Diffeomorphism (eq. (8), Algorithm 1).
+
+Each composition is either a DIFF translation step or an orbital rotation
+`p -> o + R(k(p) theta, w) (p - o)` about the centre `o` (the keypoints' centroid by default,
+`center="origin"` for the world origin), whichever lowers F_position more. The rotation step's
+Jacobian determinant is `1 - 2 rho^2 k theta (p - c) . (w x (c - o))`, positive everywhere when
+`rho < e^(1/2) / (sqrt(2) theta |w x (c - o)|)` (the DIFF bound with |v| replaced by the arc
+length at the centre); rho is searched inside `mu` times that bound.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from mapping import validate
+from mapping._compose import compose
+from mapping._report import step_map_report
+from mapping.diff import DEFAULT_MU, check_common_options
+from mapping.steps import StepMap
+
+MIN_KEYPOINTS = 2
+CENTERS = ("centroid", "origin")
+
+
+def fit_rdiff(
+    src: np.ndarray,
+    dst: np.ndarray,
+    src_wxyz: np.ndarray | None,
+    dst_wxyz: np.ndarray | None,
+    *,
+    tol_m: float = 0.005,
+    max_iterations: int = 100,
+    mu: float = DEFAULT_MU,
+    tol_rad: float = 0.01,
+    backtrack: bool = True,
+    center: str = "centroid",
+) -> StepMap:
+    """Fit R-DIFF. Options as `fit_diff`, plus `center`: the orbital rotation's centre,
+    `"centroid"` (of the keypoints entering the step; default) or `"origin"` (world origin)."""
+    t0 = time.perf_counter()
+    tol_m, max_iterations, mu, tol_rad, backtrack = check_common_options(
+        tol_m, max_iterations, mu, tol_rad, backtrack
+    )
+    center = validate.choice("center", center, CENTERS)
+    res = compose(
+        src, dst, src_wxyz, dst_wxyz, tol_m=tol_m, max_iterations=max_iterations, mu=mu,
+        rotation=True, center=center, tol_rad=tol_rad, backtrack=backtrack,
+    )
+    m = StepMap(
+        method="rdiff", src=src, dst=dst, report=None, steps=res.steps,
+        has_orientation=src_wxyz is not None,
+    )
+    m.report = step_map_report(
+        m, "rdiff", res, dst, src_wxyz, dst_wxyz, tol_m, tol_rad, t0,
+        details={
+            "mu": mu, "center": center, "rotation_steps": res.n_rotation,
+            "backtracked_steps": res.n_backtracked,
+        },
+    )
+    return m
