@@ -77,6 +77,16 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(1 << 20, gt=0, description="Largest accepted request body.")
     demo: bool = Field(True, description="Preload the paper's Experiment 1 cell on first start.")
     default_method: str = Field("auto", description="Method used when a fit names none.")
+    primary_robot: str = Field(
+        "left_arm", description="Robot the operator drives when no cell names one (--no-loop)."
+    )
+    fit_workers: int = Field(1, ge=1, le=16, description="Map fits that may run at once.")
+    quality_spacing_m: float = Field(
+        0.02, gt=0, le=0.5, description="Grid spacing of a map's quality over the box [m]."
+    )
+    stream_rate_hz: float = Field(
+        50.0, ge=30, le=500, description="Rate of the WebSocket state stream [Hz]."
+    )
     menagerie_dir: Path | None = Field(None, description="MuJoCo Menagerie folder (optional).")
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     control: LoopSettings = Field(default_factory=LoopSettings)

@@ -1,0 +1,55 @@
+#!/opt/replica/bin/python
+"""The image's HEALTHCHECK: exit 0 when `GET /healthz` answers 200, else 1 (standard library
+only, since slim images have no curl).
+
+The URL comes from `/tmp/replica-healthz-url`, written by the entrypoint from the effective
+settings; without it, from `REPLICA_HOST` / `REPLICA_PORT`.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import urllib.error
+import urllib.request
+
+HEALTH_URL_FILE = "/tmp/replica-healthz-url"
+TIMEOUT_S = 4.0  # below the HEALTHCHECK --timeout of 5 s, so the reason gets printed
+
+
+def health_url() -> str:
+    try:
+        with open(HEALTH_URL_FILE, encoding="utf-8") as f:
+            url = f.read().strip()
+        if url:
+            return url
+    except OSError:
+        pass
+    host = os.environ.get("REPLICA_HOST", "127.0.0.1").strip().strip("[]")
+    if host in ("", "0.0.0.0"):
+        host = "127.0.0.1"
+    elif host == "::":
+        host = "::1"
+    if ":" in host:
+        host = f"[{host}]"
+    return f"http://{host}:{os.environ.get('REPLICA_PORT', '8000')}/healthz"
+
+
+def main() -> int:
+    url = health_url()
+    try:
+        with urllib.request.urlopen(url, timeout=TIMEOUT_S) as response:
+            status = response.status
+    except urllib.error.HTTPError as exc:
+        status = exc.code
+    except (OSError, ValueError) as exc:
+        print(f"unhealthy: {url}: {exc}", file=sys.stderr)
+        return 1
+    if status != 200:
+        print(f"unhealthy: {url}: HTTP {status}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

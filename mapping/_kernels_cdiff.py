@@ -1,0 +1,569 @@
+"""Compiled kernels of the certified map (numba), built lazily on first use.
+
+The functions below are plain Python over numpy arrays written in the subset numba compiles;
+`kernels()` wraps them with `numba.njit(cache=True)` the first time a map needs them (never
+at import: importing numba alone costs ~0.3 s). `mapping.certified` keeps an independent,
+vectorised numpy reference of every evaluation and the tests check one against the other.
+
+Layout of a map's steps (S steps, K centres each): `C (S, K, 3)` centres [m], `W (S, K, 3)`
+weights [m], `c2 (S,)` = 1 / (2 sigma^2) [1/m^2]. Step s maps y -> y + sum_i W[s, i]
+exp(-c2[s] |y - C[s, i]|^2).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+_COMPILED: dict[str, Callable[..., Any]] = {}
+
+
+# -- evaluation -------------------------------------------------------------------------------
+def _step_disp(y0: float, y1: float, y2: float, C: np.ndarray, W: np.ndarray, s: int, c2: float,
+               want_jac: bool, D: np.ndarray) -> tuple[float, float, float]:
+    """Displacement of step s at y and (into D (3, 3), when want_jac) its Jacobian."""
+    d0 = 0.0
+    d1 = 0.0
+    d2 = 0.0
+    if want_jac:
+        for a in range(3):
+            for b in range(3):
+                D[a, b] = 0.0
+    K = C.shape[1]
+    for i in range(K):
+        e0 = y0 - C[s, i, 0]
+        e1 = y1 - C[s, i, 1]
+        e2 = y2 - C[s, i, 2]
+        k = math.exp(-c2 * (e0 * e0 + e1 * e1 + e2 * e2))
+        w0 = W[s, i, 0]
+        w1 = W[s, i, 1]
+        w2 = W[s, i, 2]
+        d0 += w0 * k
+        d1 += w1 * k
+        d2 += w2 * k
+        if want_jac:
+            g = -2.0 * c2 * k
+            g0 = g * e0
+            g1 = g * e1
+            g2 = g * e2
+            D[0, 0] += w0 * g0
+            D[0, 1] += w0 * g1
+            D[0, 2] += w0 * g2
+            D[1, 0] += w1 * g0
+            D[1, 1] += w1 * g1
+            D[1, 2] += w1 * g2
+            D[2, 0] += w2 * g0
+            D[2, 1] += w2 * g1
+            D[2, 2] += w2 * g2
+    return d0, d1, d2
+
+
+def eval_points(X: np.ndarray, A: np.ndarray, b: np.ndarray, C: np.ndarray, W: np.ndarray,
+                c2: np.ndarray, want_jac: bool, Y: np.ndarray, J: np.ndarray) -> None:
+    """Positions Y (N, 3) and, when want_jac, Jacobians J (N, 3, 3) of X (N, 3)."""
+    S = C.shape[0]
+    D = np.zeros((3, 3))
+    M = np.zeros((3, 3))
+    T = np.zeros((3, 3))
+    for n in range(X.shape[0]):
+        x0 = X[n, 0]
+        x1 = X[n, 1]
+        x2 = X[n, 2]
+        y0 = A[0, 0] * x0 + A[0, 1] * x1 + A[0, 2] * x2 + b[0]
+        y1 = A[1, 0] * x0 + A[1, 1] * x1 + A[1, 2] * x2 + b[1]
+        y2 = A[2, 0] * x0 + A[2, 1] * x1 + A[2, 2] * x2 + b[2]
+        if want_jac:
+            for a in range(3):
+                for c in range(3):
+                    M[a, c] = A[a, c]
+        for s in range(S):
+            d0, d1, d2 = _step_disp(y0, y1, y2, C, W, s, c2[s], want_jac, D)
+            if want_jac:
+                # M <- (I + D) M
+                for a in range(3):
+                    for c in range(3):
+                        T[a, c] = M[a, c] + D[a, 0] * M[0, c] + D[a, 1] * M[1, c] + D[a, 2] * M[2, c]
+                for a in range(3):
+                    for c in range(3):
+                        M[a, c] = T[a, c]
+            y0 += d0
+            y1 += d1
+            y2 += d2
+        Y[n, 0] = y0
+        Y[n, 1] = y1
+        Y[n, 2] = y2
+        if want_jac:
+            for a in range(3):
+                for c in range(3):
+                    J[n, a, c] = M[a, c]
+
+
+def max_gradient(X: np.ndarray, A: np.ndarray, b: np.ndarray, C: np.ndarray, W: np.ndarray,
+                 c2: np.ndarray) -> float:
+    """The largest Jacobian spectral norm of the map over the points X (N, 3)."""
+    n = X.shape[0]
+    Y = np.empty((n, 3))
+    J = np.empty((n, 3, 3))
+    eval_points(X, A, b, C, W, c2, True, Y, J)
+    g = 0.0
+    for i in range(n):
+        g = max(g, spectral_norm3(J[i]))
+    return g
+
+
+def eval_rotvec(X: np.ndarray, P: np.ndarray, Om: np.ndarray, c2: float, out: np.ndarray) -> None:
+    """Rotation-vector field out (N, 3) = sum_i Om[i] exp(-c2 |x - P[i]|^2) at X (N, 3)."""
+    for n in range(X.shape[0]):
+        r0 = 0.0
+        r1 = 0.0
+        r2 = 0.0
+        for i in range(P.shape[0]):
+            e0 = X[n, 0] - P[i, 0]
+            e1 = X[n, 1] - P[i, 1]
+            e2 = X[n, 2] - P[i, 2]
+            k = math.exp(-c2 * (e0 * e0 + e1 * e1 + e2 * e2))
+            r0 += Om[i, 0] * k
+            r1 += Om[i, 1] * k
+            r2 += Om[i, 2] * k
+        out[n, 0] = r0
+        out[n, 1] = r1
+        out[n, 2] = r2
+
+
+def eval_orientation(X: np.ndarray, Q: np.ndarray, P: np.ndarray, Om: np.ndarray, c2: float,
+                     q0: np.ndarray, out: np.ndarray) -> None:
+    """Orientations out (N, 4) = exp(omega(x)) (x) q0 (x) Q[n] (wxyz, Hamilton)."""
+    R = np.zeros((X.shape[0], 3))
+    eval_rotvec(X, P, Om, c2, R)
+    for n in range(X.shape[0]):
+        # b = q0 (x) q
+        aw, ax, ay, az = q0[0], q0[1], q0[2], q0[3]
+        cw, cx, cy, cz = Q[n, 0], Q[n, 1], Q[n, 2], Q[n, 3]
+        bw = aw * cw - ax * cx - ay * cy - az * cz
+        bx = aw * cx + ax * cw + ay * cz - az * cy
+        by = aw * cy - ax * cz + ay * cw + az * cx
+        bz = aw * cz + ax * cy - ay * cx + az * cw
+        ang = math.sqrt(R[n, 0] ** 2 + R[n, 1] ** 2 + R[n, 2] ** 2)
+        ew = math.cos(0.5 * ang)
+        sc = math.sin(0.5 * ang) / ang if ang > 1e-12 else 0.5
+        ex = R[n, 0] * sc
+        ey = R[n, 1] * sc
+        ez = R[n, 2] * sc
+        ow = ew * bw - ex * bx - ey * by - ez * bz
+        ox = ew * bx + ex * bw + ey * bz - ez * by
+        oy = ew * by - ex * bz + ey * bw + ez * bx
+        oz = ew * bz + ex * by - ey * bx + ez * bw
+        nrm = math.sqrt(ow * ow + ox * ox + oy * oy + oz * oz)
+        out[n, 0] = ow / nrm
+        out[n, 1] = ox / nrm
+        out[n, 2] = oy / nrm
+        out[n, 3] = oz / nrm
+
+
+def invert_points(Y: np.ndarray, Ainv: np.ndarray, b: np.ndarray, C: np.ndarray, W: np.ndarray,
+                  c2: np.ndarray, tol: float, max_iter: int, X: np.ndarray) -> int:
+    """Preimages X (N, 3) of Y (N, 3), undoing the steps in reverse order.
+
+    Each step y = x + d(x) has Lip(d) < 1 (the certificate), so x = y - d(x) is a contraction
+    with a unique fixed point; Newton on x + d(x) - y converges quadratically and the
+    fixed-point update is the fallback whenever a Newton step does not reduce the residual.
+    Returns the number of points that did not reach `tol` in some step (0 on success).
+    """
+    S = C.shape[0]
+    D = np.zeros((3, 3))
+    failed = 0
+    for n in range(Y.shape[0]):
+        y0 = Y[n, 0]
+        y1 = Y[n, 1]
+        y2 = Y[n, 2]
+        ok = True
+        for s in range(S - 1, -1, -1):
+            d0, d1, d2 = _step_disp(y0, y1, y2, C, W, s, c2[s], False, D)
+            x0 = y0 - d0
+            x1 = y1 - d1
+            x2 = y2 - d2
+            conv = False
+            for _ in range(max_iter):
+                d0, d1, d2 = _step_disp(x0, x1, x2, C, W, s, c2[s], True, D)
+                f0 = x0 + d0 - y0
+                f1 = x1 + d1 - y1
+                f2 = x2 + d2 - y2
+                err = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
+                if err <= tol:
+                    conv = True
+                    break
+                # Newton: solve (I + D) dx = -f by Cramer's rule (det > 0 by the certificate)
+                m00 = 1.0 + D[0, 0]
+                m01 = D[0, 1]
+                m02 = D[0, 2]
+                m10 = D[1, 0]
+                m11 = 1.0 + D[1, 1]
+                m12 = D[1, 2]
+                m20 = D[2, 0]
+                m21 = D[2, 1]
+                m22 = 1.0 + D[2, 2]
+                c00 = m11 * m22 - m12 * m21
+                c01 = m02 * m21 - m01 * m22
+                c02 = m01 * m12 - m02 * m11
+                c10 = m12 * m20 - m10 * m22
+                c11 = m00 * m22 - m02 * m20
+                c12 = m02 * m10 - m00 * m12
+                c20 = m10 * m21 - m11 * m20
+                c21 = m01 * m20 - m00 * m21
+                c22 = m00 * m11 - m01 * m10
+                det = m00 * c00 + m01 * c10 + m02 * c20
+                n0 = x0 - (c00 * f0 + c01 * f1 + c02 * f2) / det
+                n1 = x1 - (c10 * f0 + c11 * f1 + c12 * f2) / det
+                n2 = x2 - (c20 * f0 + c21 * f1 + c22 * f2) / det
+                e0, e1, e2 = _step_disp(n0, n1, n2, C, W, s, c2[s], False, D)
+                g0 = n0 + e0 - y0
+                g1 = n1 + e1 - y1
+                g2 = n2 + e2 - y2
+                if math.sqrt(g0 * g0 + g1 * g1 + g2 * g2) < err:
+                    x0, x1, x2 = n0, n1, n2
+                else:
+                    x0 = y0 - d0
+                    x1 = y1 - d1
+                    x2 = y2 - d2
+            if not conv:
+                ok = False
+            y0, y1, y2 = x0, x1, x2
+        if not ok:
+            failed += 1
+        z0 = y0 - b[0]
+        z1 = y1 - b[1]
+        z2 = y2 - b[2]
+        X[n, 0] = Ainv[0, 0] * z0 + Ainv[0, 1] * z1 + Ainv[0, 2] * z2
+        X[n, 1] = Ainv[1, 0] * z0 + Ainv[1, 1] * z1 + Ainv[1, 2] * z2
+        X[n, 2] = Ainv[2, 0] * z0 + Ainv[2, 1] * z1 + Ainv[2, 2] * z2
+    return failed
+
+
+# -- the Lipschitz certificate ----------------------------------------------------------------
+def sym_eigmax(a00: float, a11: float, a22: float, a01: float, a02: float, a12: float) -> float:
+    """Largest eigenvalue of a symmetric positive semi-definite 3x3 matrix (closed form)."""
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    tr = a00 + a11 + a22
+    if p1 <= 1e-30 * (tr * tr + 1e-300):
+        lam = max(a00, max(a11, a22))
+    else:
+        q = tr / 3.0
+        b00 = a00 - q
+        b11 = a11 - q
+        b22 = a22 - q
+        p2 = b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * p1
+        p = math.sqrt(p2 / 6.0)
+        detb = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02)
+                + a02 * (a01 * a12 - b11 * a02))
+        r = detb / (2.0 * p * p * p)
+        r = min(1.0, max(-1.0, r))
+        lam = q + 2.0 * p * math.cos(math.acos(r) / 3.0)
+    # accurate to rounding (covered by the caller's margin); never below the largest diagonal
+    return max(lam, max(a00, max(a11, a22)), 0.0)
+
+
+def spectral_norm3(D: np.ndarray) -> float:
+    """Largest singular value of a 3x3 matrix, rounded up by a relative 1e-12."""
+    a00 = D[0, 0] * D[0, 0] + D[1, 0] * D[1, 0] + D[2, 0] * D[2, 0]
+    a11 = D[0, 1] * D[0, 1] + D[1, 1] * D[1, 1] + D[2, 1] * D[2, 1]
+    a22 = D[0, 2] * D[0, 2] + D[1, 2] * D[1, 2] + D[2, 2] * D[2, 2]
+    a01 = D[0, 0] * D[0, 1] + D[1, 0] * D[1, 1] + D[2, 0] * D[2, 1]
+    a02 = D[0, 0] * D[0, 2] + D[1, 0] * D[1, 2] + D[2, 0] * D[2, 2]
+    a12 = D[0, 1] * D[0, 2] + D[1, 1] * D[1, 2] + D[2, 1] * D[2, 2]
+    return math.sqrt(sym_eigmax(a00, a11, a22, a01, a02, a12)) * (1.0 + 1e-12)
+
+
+def _third_envelope(r: float, sigma: float) -> float:
+    """sup_{s >= r} of a bound of the third derivative of exp(-s^2 / (2 sigma^2)) at radius s.
+
+    The third derivative is phi (-(e e e) / sigma^6 + sym(I e) / sigma^4), so for unit
+    vectors |T(u, v, w)| <= phi (s^3 / sigma^6 + 3 s / sigma^4) = exp(-u^2/2) (u^3 + 3u) /
+    sigma^3 with u = s / sigma, which rises to its peak at u = 3^(1/4) and then decreases.
+    """
+    u = max(r / sigma, 3.0**0.25)
+    return math.exp(-0.5 * u * u) * (u * u * u + 3.0 * u) / (sigma * sigma * sigma)
+
+
+def _box_bound(cx: float, cy: float, cz: float, hx: float, hy: float, hz: float,
+               C: np.ndarray, W: np.ndarray, wn: np.ndarray, sigma: float,
+               D: np.ndarray, T: np.ndarray) -> tuple[float, float]:
+    """(||Dd(centre)||_2, an upper bound of ||Dd|| over the box) by Taylor's theorem.
+
+    For x = centre + h in the box: Dd(x) = Dd(c) + D2d(c)[h] + R with ||D2d(c)[h]||_2 <=
+    sqrt(lambda_max(G)) |h| (G the Gram matrix of the exact second derivative at the centre,
+    cancellations included) and
+    ||R|| <= |h|^2 / 2 sum_i |W_i| sup_box |D3 phi_i|; or, when smaller, the zero-order bound
+    sum_i |W_i| sup_box |grad phi_i| (which settles boxes far from every centre at once).
+    """
+    c2 = 0.5 / (sigma * sigma)
+    s2 = sigma * sigma
+    for a in range(3):
+        for b in range(3):
+            D[a, b] = 0.0
+            for c in range(3):
+                T[a, b, c] = 0.0
+    h3 = 0.0
+    z0 = 0.0
+    far = 0.0
+    for i in range(C.shape[0]):
+        e0 = cx - C[i, 0]
+        e1 = cy - C[i, 1]
+        e2 = cz - C[i, 2]
+        q0 = max(0.0, abs(e0) - hx)
+        q1 = max(0.0, abs(e1) - hy)
+        q2 = max(0.0, abs(e2) - hz)
+        rmin = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+        # zero order: one kernel's gradient norm (r / sigma^2) phi(r) peaks at r = sigma
+        ur = max(rmin / sigma, 1.0)
+        gmax = wn[i] * ur * math.exp(-0.5 * ur * ur) / sigma
+        if rmin > 4.0 * sigma:
+            # a far centre adds at most gmax anywhere in the box: bound it, skip its terms
+            far += gmax
+            continue
+        z0 += gmax
+        h3 += wn[i] * _third_envelope(rmin, sigma)
+        k = math.exp(-c2 * (e0 * e0 + e1 * e1 + e2 * e2))
+        g = -k / s2
+        w0 = W[i, 0]
+        w1 = W[i, 1]
+        w2 = W[i, 2]
+        D[0, 0] += w0 * g * e0
+        D[0, 1] += w0 * g * e1
+        D[0, 2] += w0 * g * e2
+        D[1, 0] += w1 * g * e0
+        D[1, 1] += w1 * g * e1
+        D[1, 2] += w1 * g * e2
+        D[2, 0] += w2 * g * e0
+        D[2, 1] += w2 * g * e1
+        D[2, 2] += w2 * g * e2
+        # Hessian of phi_i: k (e e^T / sigma^4 - I / sigma^2)
+        kk = k / (s2 * s2)
+        h00 = kk * e0 * e0 + g
+        h11 = kk * e1 * e1 + g
+        h22 = kk * e2 * e2 + g
+        h01 = kk * e0 * e1
+        h02 = kk * e0 * e2
+        h12 = kk * e1 * e2
+        for a in range(3):
+            w = W[i, a]
+            T[a, 0, 0] += w * h00
+            T[a, 1, 1] += w * h11
+            T[a, 2, 2] += w * h22
+            T[a, 0, 1] += w * h01
+            T[a, 0, 2] += w * h02
+            T[a, 1, 2] += w * h12
+    # sup_{|h| = 1} ||sum_a h_a T_a||_2 <= sqrt(lambda_max(G)), G_ab = <T_a, T_b>_F, where
+    # T_a = dDd/dx_a[., .] is the matrix T[:, :, a] (T is symmetric in its last two indices)
+    T[0, 1, 0] = T[0, 0, 1]
+    T[0, 2, 0] = T[0, 0, 2]
+    T[0, 2, 1] = T[0, 1, 2]
+    T[1, 1, 0] = T[1, 0, 1]
+    T[1, 2, 0] = T[1, 0, 2]
+    T[1, 2, 1] = T[1, 1, 2]
+    T[2, 1, 0] = T[2, 0, 1]
+    T[2, 2, 0] = T[2, 0, 2]
+    T[2, 2, 1] = T[2, 1, 2]
+    g00 = 0.0
+    g11 = 0.0
+    g22 = 0.0
+    g01 = 0.0
+    g02 = 0.0
+    g12 = 0.0
+    for a in range(3):
+        for b in range(3):
+            t0 = T[a, b, 0]
+            t1 = T[a, b, 1]
+            t2 = T[a, b, 2]
+            g00 += t0 * t0
+            g11 += t1 * t1
+            g22 += t2 * t2
+            g01 += t0 * t1
+            g02 += t0 * t2
+            g12 += t1 * t2
+    tf = sym_eigmax(g00, g11, g22, g01, g02, g12)
+    val = spectral_norm3(D)
+    rad = math.sqrt(hx * hx + hy * hy + hz * hz)
+    taylor = val + rad * math.sqrt(tf) * (1.0 + 1e-12) + 0.5 * rad * rad * h3
+    # `val` leaves out the far centres (at most `far`): a lower bound only up to `far`, which
+    # is harmless (lower bounds only decide which boxes to split, never the result)
+    return val, (min(taylor, z0) + far) * (1.0 + 1e-12)
+
+
+def _seed_lower(C: np.ndarray, W: np.ndarray, wn: np.ndarray, sigma: float, D: np.ndarray,
+                T: np.ndarray) -> float:
+    """max ||Dd|| over each centre and the sphere of radius sigma around it (where one
+    kernel's gradient peaks) in 26 directions: a good lower bound early prunes most boxes."""
+    lower = 0.0
+    K = C.shape[0]
+    for i in range(K):
+        for a in range(-1, 2):
+            for b in range(-1, 2):
+                for c in range(-1, 2):
+                    r = math.sqrt(a * a + b * b + c * c)
+                    f = sigma / r if r > 0 else 0.0
+                    v, _ = _box_bound(C[i, 0] + a * f, C[i, 1] + b * f, C[i, 2] + c * f,
+                                      0.0, 0.0, 0.0, C, W, wn, sigma, D, T)
+                    lower = max(lower, v)
+    return lower
+
+
+def lipschitz_sample(C: np.ndarray, W: np.ndarray, sigma: float) -> float:
+    """A fast estimate (a sampled value, no bound) of Lip(d), for ranking candidate fits."""
+    K = C.shape[0]
+    wn = np.zeros(K)
+    for i in range(K):
+        wn[i] = math.sqrt(W[i, 0] ** 2 + W[i, 1] ** 2 + W[i, 2] ** 2)
+    return _seed_lower(C, W, wn, sigma, np.zeros((3, 3)), np.zeros((3, 3, 3)))
+
+
+def lipschitz_bound(C: np.ndarray, W: np.ndarray, sigma: float, rel_tol: float,
+                    enough: float, max_boxes: int) -> tuple[float, float, int]:
+    """A certified upper bound of Lip(d) = sup_x ||Dd(x)||_2 over all of R^3.
+
+    d(x) = sum_i W[i] exp(-|x - C[i]|^2 / (2 sigma^2)). Branch and bound over boxes covering
+    the centres' bounding box grown by m sigma: a box's bound is a second-order Taylor bound
+    around its centre (see `_box_bound`); boxes whose bound
+    exceeds both (1 + rel_tol) times the best value seen and `enough` (a bound below `enough`
+    is all the caller needs) are split in 8. Outside the grown box
+    every centre is at least m sigma away, where ||Dd|| <= sum |W_i| gamma(m sigma) with
+    gamma(r) = r / sigma^2 exp(-r^2 / (2 sigma^2)) the largest gradient of one kernel.
+    Returns (upper bound, largest value seen (a lower bound), boxes evaluated).
+    """
+    K = C.shape[0]
+    wn = np.zeros(K)
+    wsum = 0.0
+    for i in range(K):
+        wn[i] = math.sqrt(W[i, 0] ** 2 + W[i, 1] ** 2 + W[i, 2] ** 2)
+        wsum += wn[i]
+    if wsum == 0.0:
+        return 0.0, 0.0, 0
+    lo0 = C[0, 0]
+    hi0 = C[0, 0]
+    lo1 = C[0, 1]
+    hi1 = C[0, 1]
+    lo2 = C[0, 2]
+    hi2 = C[0, 2]
+    for i in range(K):
+        lo0 = min(lo0, C[i, 0])
+        hi0 = max(hi0, C[i, 0])
+        lo1 = min(lo1, C[i, 1])
+        hi1 = max(hi1, C[i, 1])
+        lo2 = min(lo2, C[i, 2])
+        hi2 = max(hi2, C[i, 2])
+    D = np.zeros((3, 3))
+    T = np.zeros((3, 3, 3))
+    # the largest value at the centres themselves starts the lower bound
+    lower = _seed_lower(C, W, wn, sigma, D, T)
+    # grow m until the outside is negligible against the scale of the field
+    m = 4.0
+    scale = wsum * math.exp(-0.5) / sigma
+    while m < 40.0:
+        out = wsum * (m / sigma) * math.exp(-0.5 * m * m)
+        if out <= 1e-4 * max(lower, 1e-3 * scale):
+            break
+        m += 1.0
+    outside = wsum * (m / sigma) * math.exp(-0.5 * m * m)
+    # initial boxes: cubes of side ~ 3 sigma over the grown box (far ones settle at once)
+    ext0 = hi0 - lo0 + 2.0 * m * sigma
+    ext1 = hi1 - lo1 + 2.0 * m * sigma
+    ext2 = hi2 - lo2 + 2.0 * m * sigma
+    side = 3.0 * sigma
+    n0 = max(1, int(math.ceil(ext0 / side)))
+    n1 = max(1, int(math.ceil(ext1 / side)))
+    n2 = max(1, int(math.ceil(ext2 / side)))
+    cap = max(max_boxes, 8 * n0 * n1 * n2 + 8)
+    bx = np.empty((cap, 6))
+    bu = np.empty(cap)
+    nb = 0
+    for a in range(n0):
+        for b in range(n1):
+            for c in range(n2):
+                hx = 0.5 * ext0 / n0
+                hy = 0.5 * ext1 / n1
+                hz = 0.5 * ext2 / n2
+                cx = lo0 - m * sigma + (2 * a + 1) * hx
+                cy = lo1 - m * sigma + (2 * b + 1) * hy
+                cz = lo2 - m * sigma + (2 * c + 1) * hz
+                v, u = _box_bound(cx, cy, cz, hx, hy, hz, C, W, wn, sigma, D, T)
+                lower = max(lower, v)
+                bx[nb, 0] = cx
+                bx[nb, 1] = cy
+                bx[nb, 2] = cz
+                bx[nb, 3] = hx
+                bx[nb, 4] = hy
+                bx[nb, 5] = hz
+                bu[nb] = u
+                nb += 1
+    evaluated = nb
+    settled = outside
+    while nb > 0:
+        # pop the last box; settle it or split it
+        nb -= 1
+        u = bu[nb]
+        if u <= lower * (1.0 + rel_tol) or u <= enough:
+            settled = max(settled, u)
+            continue
+        if nb + 8 > cap or evaluated >= max_boxes:
+            # out of budget: the remaining bounds are still valid, only looser
+            settled = max(settled, u)
+            for j in range(nb):
+                settled = max(settled, bu[j])
+            nb = 0
+            break
+        cx = bx[nb, 0]
+        cy = bx[nb, 1]
+        cz = bx[nb, 2]
+        hx = 0.5 * bx[nb, 3]
+        hy = 0.5 * bx[nb, 4]
+        hz = 0.5 * bx[nb, 5]
+        for a in range(2):
+            for b in range(2):
+                for c in range(2):
+                    ccx = cx + (2 * a - 1) * hx
+                    ccy = cy + (2 * b - 1) * hy
+                    ccz = cz + (2 * c - 1) * hz
+                    v, uu = _box_bound(ccx, ccy, ccz, hx, hy, hz, C, W, wn, sigma, D, T)
+                    lower = max(lower, v)
+                    bx[nb, 0] = ccx
+                    bx[nb, 1] = ccy
+                    bx[nb, 2] = ccz
+                    bx[nb, 3] = hx
+                    bx[nb, 4] = hy
+                    bx[nb, 5] = hz
+                    bu[nb] = uu
+                    nb += 1
+                    evaluated += 1
+    return max(settled, lower), lower, evaluated
+
+
+_NAMES = (
+    "eval_points", "eval_orientation", "invert_points", "lipschitz_bound", "lipschitz_sample",
+    "max_gradient",
+)
+_HELPERS = ("_step_disp", "eval_rotvec", "sym_eigmax", "spectral_norm3", "_third_envelope", "_box_bound",
+            "_seed_lower")
+
+
+def kernels() -> dict[str, Callable[..., Any]]:
+    """The compiled kernels by name (compiled, or loaded from numba's cache, on first call)."""
+    if not _COMPILED:
+        import numba
+
+        g = globals()
+        # helpers first: the jitted entry points resolve them from this module's globals
+        for name in _HELPERS + _NAMES:
+            g[name] = numba.njit(cache=True)(g[name])
+        for name in _NAMES:
+            _COMPILED[name] = g[name]
+    return _COMPILED
+
+
+def python_kernels() -> dict[str, Callable[..., Any]]:
+    """The same kernels run as plain Python (slow; for tests and as a numba-free fallback)."""
+    if _COMPILED:
+        return {name: _COMPILED[name].py_func for name in _NAMES}  # type: ignore[attr-defined]
+    g = globals()
+    return {name: g[name] for name in _NAMES}

@@ -1,0 +1,495 @@
+"""numba kernels (imported, and compiled, only on first use through `mapping._kernels`).
+
+Each kernel mirrors a numpy reference in `mapping.steps`, `mapping.twisted_affine` or
+`mapping.tadiff`; `tests/mapping/test_kernels.py` compares them to 1e-12.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, inline="always")
+def _sigmoid(z):
+    return 0.5 * (1.0 + math.tanh(0.5 * z))
+
+
+@njit(cache=True)
+def _prefix_point(p, pre, out):
+    """Twisted affine prefix of one point into out (3,)."""
+    x = p[0] - pre[1]
+    y = p[1] - pre[2]
+    z = p[2] - pre[3]
+    mode = int(pre[0])
+    phi0 = pre[16]
+    theta0 = pre[17]
+    rho = pre[18]
+    if mode == 1 and (phi0 != 0.0 or theta0 != 0.0):
+        phi = phi0 * _sigmoid(rho * x)
+        cp = math.cos(phi)
+        sp = math.sin(phi)
+        y1 = cp * y - sp * z
+        z1 = sp * y + cp * z
+        th = theta0 * _sigmoid(rho * y1)
+        ct = math.cos(th)
+        st = math.sin(th)
+        wx = ct * x + st * z1
+        wy = y1
+        wz = -st * x + ct * z1
+    elif mode == 2 and (phi0 != 0.0 or theta0 != 0.0):
+        phi = phi0 * _sigmoid(rho * x)
+        th = theta0 * _sigmoid(rho * y)
+        wx = math.cos(th) * x
+        wy = math.cos(phi) * y - math.sin(phi) * z
+        wz = z
+    else:
+        wx = x
+        wy = y
+        wz = z
+    for i in range(3):
+        out[i] = pre[7 + 3 * i] * wx + pre[8 + 3 * i] * wy + pre[9 + 3 * i] * wz + pre[4 + i]
+
+
+@njit(cache=True)
+def _prefix_jac(p, pre, J):
+    """Jacobian (3, 3) of the prefix at one point into J."""
+    x = p[0] - pre[1]
+    y = p[1] - pre[2]
+    z = p[2] - pre[3]
+    mode = int(pre[0])
+    phi0 = pre[16]
+    theta0 = pre[17]
+    rho = pre[18]
+    T = np.eye(3)
+    if mode == 1 and (phi0 != 0.0 or theta0 != 0.0):
+        sx = _sigmoid(rho * x)
+        phi = phi0 * sx
+        dphi = phi0 * rho * sx * (1.0 - sx)
+        cp = math.cos(phi)
+        sp = math.sin(phi)
+        y1 = cp * y - sp * z
+        z1 = sp * y + cp * z
+        sy = _sigmoid(rho * y1)
+        th = theta0 * sy
+        dth = theta0 * rho * sy * (1.0 - sy)
+        ct = math.cos(th)
+        st = math.sin(th)
+        x2 = ct * x + st * z1
+        z2 = -st * x + ct * z1
+        J1 = np.zeros((3, 3))
+        J1[0, 0] = 1.0
+        J1[1, 0] = -z1 * dphi
+        J1[1, 1] = cp
+        J1[1, 2] = -sp
+        J1[2, 0] = y1 * dphi
+        J1[2, 1] = sp
+        J1[2, 2] = cp
+        J2 = np.zeros((3, 3))
+        J2[0, 0] = ct
+        J2[0, 1] = dth * z2
+        J2[0, 2] = st
+        J2[1, 1] = 1.0
+        J2[2, 0] = -st
+        J2[2, 1] = -dth * x2
+        J2[2, 2] = ct
+        for i in range(3):
+            for j in range(3):
+                T[i, j] = J2[i, 0] * J1[0, j] + J2[i, 1] * J1[1, j] + J2[i, 2] * J1[2, j]
+    elif mode == 2 and (phi0 != 0.0 or theta0 != 0.0):
+        sx = _sigmoid(rho * x)
+        phi = phi0 * sx
+        dphi = phi0 * rho * sx * (1.0 - sx)
+        sy = _sigmoid(rho * y)
+        th = theta0 * sy
+        dth = theta0 * rho * sy * (1.0 - sy)
+        cp = math.cos(phi)
+        sp = math.sin(phi)
+        T[0, 0] = math.cos(th)
+        T[0, 1] = -x * math.sin(th) * dth
+        T[1, 0] = dphi * (-sp * y - cp * z)
+        T[1, 1] = cp
+        T[1, 2] = -sp
+        T[2, 2] = 1.0
+    for i in range(3):
+        for j in range(3):
+            J[i, j] = (
+                pre[7 + 3 * i] * T[0, j] + pre[8 + 3 * i] * T[1, j] + pre[9 + 3 * i] * T[2, j]
+            )
+
+
+@njit(cache=True)
+def _step_point(x, j, kind, centre, rho, vec, origin, axis, angle):
+    """Position step j applied in place to x (3,)."""
+    d0 = x[0] - centre[j, 0]
+    d1 = x[1] - centre[j, 1]
+    d2 = x[2] - centre[j, 2]
+    r = rho[j]
+    k = math.exp(-r * r * (d0 * d0 + d1 * d1 + d2 * d2))
+    if kind[j] == 0:
+        x[0] += k * vec[j, 0]
+        x[1] += k * vec[j, 1]
+        x[2] += k * vec[j, 2]
+    else:
+        w0 = axis[j, 0]
+        w1 = axis[j, 1]
+        w2 = axis[j, 2]
+        u0 = x[0] - origin[j, 0]
+        u1 = x[1] - origin[j, 1]
+        u2 = x[2] - origin[j, 2]
+        a = k * angle[j]
+        c = math.cos(a)
+        s = math.sin(a)
+        wu = w0 * u0 + w1 * u1 + w2 * u2
+        x[0] = origin[j, 0] + u0 * c + (w1 * u2 - w2 * u1) * s + w0 * wu * (1.0 - c)
+        x[1] = origin[j, 1] + u1 * c + (w2 * u0 - w0 * u2) * s + w1 * wu * (1.0 - c)
+        x[2] = origin[j, 2] + u2 * c + (w0 * u1 - w1 * u0) * s + w2 * wu * (1.0 - c)
+
+
+@njit(cache=True)
+def _step_jac(x, J, j, kind, centre, rho, vec, origin, axis, angle, R, tmp):
+    """Position step j applied in place to x and its Jacobian left-multiplied into J."""
+    d0 = x[0] - centre[j, 0]
+    d1 = x[1] - centre[j, 1]
+    d2 = x[2] - centre[j, 2]
+    r = rho[j]
+    k = math.exp(-r * r * (d0 * d0 + d1 * d1 + d2 * d2))
+    g = -2.0 * r * r * k
+    g0 = g * d0
+    g1 = g * d1
+    g2 = g * d2
+    # gJ = grad_k^T J (row vector)
+    gJ0 = g0 * J[0, 0] + g1 * J[1, 0] + g2 * J[2, 0]
+    gJ1 = g0 * J[0, 1] + g1 * J[1, 1] + g2 * J[2, 1]
+    gJ2 = g0 * J[0, 2] + g1 * J[1, 2] + g2 * J[2, 2]
+    if kind[j] == 0:
+        for i in range(3):
+            vi = vec[j, i]
+            J[i, 0] += vi * gJ0
+            J[i, 1] += vi * gJ1
+            J[i, 2] += vi * gJ2
+            x[i] += k * vi
+        return
+    w0 = axis[j, 0]
+    w1 = axis[j, 1]
+    w2 = axis[j, 2]
+    th = angle[j]
+    a = k * th
+    c = math.cos(a)
+    s = math.sin(a)
+    C = 1.0 - c
+    R[0, 0] = c + w0 * w0 * C
+    R[0, 1] = -w2 * s + w0 * w1 * C
+    R[0, 2] = w1 * s + w0 * w2 * C
+    R[1, 0] = w2 * s + w1 * w0 * C
+    R[1, 1] = c + w1 * w1 * C
+    R[1, 2] = -w0 * s + w1 * w2 * C
+    R[2, 0] = -w1 * s + w2 * w0 * C
+    R[2, 1] = w0 * s + w2 * w1 * C
+    R[2, 2] = c + w2 * w2 * C
+    u0 = x[0] - origin[j, 0]
+    u1 = x[1] - origin[j, 1]
+    u2 = x[2] - origin[j, 2]
+    ru0 = R[0, 0] * u0 + R[0, 1] * u1 + R[0, 2] * u2
+    ru1 = R[1, 0] * u0 + R[1, 1] * u1 + R[1, 2] * u2
+    ru2 = R[2, 0] * u0 + R[2, 1] * u1 + R[2, 2] * u2
+    # theta * (w x R u)
+    e0 = th * (w1 * ru2 - w2 * ru1)
+    e1 = th * (w2 * ru0 - w0 * ru2)
+    e2 = th * (w0 * ru1 - w1 * ru0)
+    for i in range(3):
+        for m in range(3):
+            tmp[i, m] = R[i, 0] * J[0, m] + R[i, 1] * J[1, m] + R[i, 2] * J[2, m]
+    for m in range(3):
+        J[0, m] = tmp[0, m] + e0 * (gJ0 if m == 0 else (gJ1 if m == 1 else gJ2))
+        J[1, m] = tmp[1, m] + e1 * (gJ0 if m == 0 else (gJ1 if m == 1 else gJ2))
+        J[2, m] = tmp[2, m] + e2 * (gJ0 if m == 0 else (gJ1 if m == 1 else gJ2))
+    x[0] = origin[j, 0] + ru0
+    x[1] = origin[j, 1] + ru1
+    x[2] = origin[j, 2] + ru2
+
+
+@njit(cache=True)
+def _ostep(x, q, j, o_centre, o_rho, o_axis, o_angle):
+    """Orientation step j applied in place to q (4,) at position x."""
+    d0 = x[0] - o_centre[j, 0]
+    d1 = x[1] - o_centre[j, 1]
+    d2 = x[2] - o_centre[j, 2]
+    r = o_rho[j]
+    k = math.exp(-r * r * (d0 * d0 + d1 * d1 + d2 * d2))
+    h = 0.5 * k * o_angle[j]
+    aw = math.cos(h)
+    sh = math.sin(h)
+    ax = sh * o_axis[j, 0]
+    ay = sh * o_axis[j, 1]
+    az = sh * o_axis[j, 2]
+    bw = q[0]
+    bx = q[1]
+    by = q[2]
+    bz = q[3]
+    q[0] = aw * bw - ax * bx - ay * by - az * bz
+    q[1] = aw * bx + ax * bw + ay * bz - az * by
+    q[2] = aw * by - ax * bz + ay * bw + az * bx
+    q[3] = aw * bz + ax * by - ay * bx + az * bw
+
+
+@njit(cache=True)
+def _position_into(p, x, kind, centre, rho, vec, origin, axis, angle, pre):
+    if pre.shape[0] > 0:
+        _prefix_point(p, pre, x)
+    else:
+        x[0] = p[0]
+        x[1] = p[1]
+        x[2] = p[2]
+    for j in range(kind.shape[0]):
+        _step_point(x, j, kind, centre, rho, vec, origin, axis, angle)
+
+
+@njit(cache=True)
+def position_batch(
+    P, kind, centre, rho, vec, origin, axis, angle, o_centre, o_rho, o_axis, o_angle, pre
+):
+    n = P.shape[0]
+    out = np.empty((n, 3))
+    x = np.empty(3)
+    for i in range(n):
+        _position_into(P[i], x, kind, centre, rho, vec, origin, axis, angle, pre)
+        out[i, 0] = x[0]
+        out[i, 1] = x[1]
+        out[i, 2] = x[2]
+    return out
+
+
+@njit(cache=True)
+def position_one(
+    p, kind, centre, rho, vec, origin, axis, angle, o_centre, o_rho, o_axis, o_angle, pre
+):
+    x = np.empty(3)
+    _position_into(p, x, kind, centre, rho, vec, origin, axis, angle, pre)
+    return x
+
+
+@njit(cache=True)
+def jacobian_batch(
+    P, kind, centre, rho, vec, origin, axis, angle, o_centre, o_rho, o_axis, o_angle, pre
+):
+    n = P.shape[0]
+    out = np.empty((n, 3, 3))
+    x = np.empty(3)
+    J = np.empty((3, 3))
+    R = np.empty((3, 3))
+    tmp = np.empty((3, 3))
+    for i in range(n):
+        if pre.shape[0] > 0:
+            _prefix_jac(P[i], pre, J)
+            _prefix_point(P[i], pre, x)
+        else:
+            for a in range(3):
+                x[a] = P[i, a]
+                for b in range(3):
+                    J[a, b] = 1.0 if a == b else 0.0
+        for j in range(kind.shape[0]):
+            _step_jac(x, J, j, kind, centre, rho, vec, origin, axis, angle, R, tmp)
+        for a in range(3):
+            for b in range(3):
+                out[i, a, b] = J[a, b]
+    return out
+
+
+@njit(cache=True)
+def _pose_into(p, q, x, qo, kind, centre, rho, vec, origin, axis, angle, o_centre, o_rho,
+               o_axis, o_angle, pre):
+    if pre.shape[0] > 0:
+        _prefix_point(p, pre, x)
+    else:
+        x[0] = p[0]
+        x[1] = p[1]
+        x[2] = p[2]
+    for a in range(4):
+        qo[a] = q[a]
+    nj = kind.shape[0]
+    no = o_rho.shape[0]
+    for j in range(max(nj, no)):
+        if j < no:
+            _ostep(x, qo, j, o_centre, o_rho, o_axis, o_angle)
+        if j < nj:
+            _step_point(x, j, kind, centre, rho, vec, origin, axis, angle)
+
+
+@njit(cache=True)
+def orientation_batch(
+    P, Q, kind, centre, rho, vec, origin, axis, angle, o_centre, o_rho, o_axis, o_angle, pre
+):
+    n = P.shape[0]
+    out = np.empty((n, 4))
+    x = np.empty(3)
+    qo = np.empty(4)
+    for i in range(n):
+        _pose_into(P[i], Q[i], x, qo, kind, centre, rho, vec, origin, axis, angle, o_centre,
+                   o_rho, o_axis, o_angle, pre)
+        for a in range(4):
+            out[i, a] = qo[a]
+    return out
+
+
+@njit(cache=True)
+def pose_one(
+    p, q, kind, centre, rho, vec, origin, axis, angle, o_centre, o_rho, o_axis, o_angle, pre
+):
+    x = np.empty(3)
+    qo = np.empty(4)
+    _pose_into(p, q, x, qo, kind, centre, rho, vec, origin, axis, angle, o_centre, o_rho,
+               o_axis, o_angle, pre)
+    if qo[0] < 0.0:
+        for a in range(4):
+            qo[a] = -qo[a]
+    return x, qo
+
+
+# -- TA-DIFF objective -------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def ta_objective(A, W, G, eps2):
+    """F_TA and gradient (see mapping.tadiff._objective, the numpy reference)."""
+    ax, ay, az = A[0], A[1], A[2]
+    sxy, sxz, syz = A[3], A[4], A[5]
+    cf, sf = math.cos(A[6]), math.sin(A[6])
+    ct, st = math.cos(A[7]), math.sin(A[7])
+    cs, ss = math.cos(A[8]), math.sin(A[8])
+    Rx = np.array([[1.0, 0.0, 0.0], [0.0, cf, -sf], [0.0, sf, cf]])
+    Ry = np.array([[ct, 0.0, st], [0.0, 1.0, 0.0], [-st, 0.0, ct]])
+    Rz = np.array([[cs, -ss, 0.0], [ss, cs, 0.0], [0.0, 0.0, 1.0]])
+    dRx = np.array([[0.0, 0.0, 0.0], [0.0, -sf, -cf], [0.0, cf, -sf]])
+    dRy = np.array([[-st, 0.0, ct], [0.0, 0.0, 0.0], [-ct, 0.0, -st]])
+    dRz = np.array([[-ss, -cs, 0.0], [cs, -ss, 0.0], [0.0, 0.0, 0.0]])
+    Sh = np.array([[1.0, sxy, sxz], [0.0, 1.0, syz], [0.0, 0.0, 1.0]])
+    S = np.array([[ax, 0.0, 0.0], [0.0, ay, 0.0], [0.0, 0.0, az]])
+    RyRx = Ry @ Rx
+    Rot = Rz @ RyRx
+    ShRot = Sh @ Rot
+    SSh = S @ Sh
+    M = S @ ShRot
+    K = W.shape[0]
+    Gm = np.zeros((3, 3))
+    f = 0.0
+    for k in range(K):
+        r0 = M[0, 0] * W[k, 0] + M[0, 1] * W[k, 1] + M[0, 2] * W[k, 2] - G[k, 0]
+        r1 = M[1, 0] * W[k, 0] + M[1, 1] * W[k, 1] + M[1, 2] * W[k, 2] - G[k, 1]
+        r2 = M[2, 0] * W[k, 0] + M[2, 1] * W[k, 1] + M[2, 2] * W[k, 2] - G[k, 2]
+        nr = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2 + eps2)
+        f += nr
+        for j in range(3):
+            Gm[0, j] += r0 / nr * W[k, j]
+            Gm[1, j] += r1 / nr * W[k, j]
+            Gm[2, j] += r2 / nr * W[k, j]
+    f /= K
+    Gm /= K
+    g = np.zeros(9)
+    for i in range(3):
+        for j in range(3):
+            g[i] += Gm[i, j] * ShRot[i, j]
+    # d M / d s = S (e_a e_b^T) Rot: row a of S times row b of Rot
+    D1 = np.zeros((3, 3))
+    D2 = np.zeros((3, 3))
+    D3 = np.zeros((3, 3))
+    for j in range(3):
+        D1[0, j] = ax * Rot[1, j]
+        D2[0, j] = ax * Rot[2, j]
+        D3[1, j] = ay * Rot[2, j]
+    E6 = SSh @ Rz @ Ry @ dRx
+    E7 = SSh @ Rz @ dRy @ Rx
+    E8 = SSh @ dRz @ RyRx
+    for i in range(3):
+        for j in range(3):
+            gm = Gm[i, j]
+            g[3] += gm * D1[i, j]
+            g[4] += gm * D2[i, j]
+            g[5] += gm * D3[i, j]
+            g[6] += gm * E6[i, j]
+            g[7] += gm * E7[i, j]
+            g[8] += gm * E8[i, j]
+    return f, g
+
+
+@njit(cache=True)
+def ta_minimize(A0, lo, hi, W, G, eps2, maxiter, gtol, ftol):
+    """Minimise F_TA over the box [lo, hi] by projected BFGS (a bounded quasi-Newton method):
+    BFGS directions on the free variables (those not held at a bound by the gradient), a
+    projected Armijo backtracking line search. Returns (A, f, evaluations)."""
+    n = A0.shape[0]
+    x = np.minimum(np.maximum(A0, lo), hi)
+    f, g = ta_objective(x, W, G, eps2)
+    nfev = 1
+    H = np.eye(n)
+    free = np.empty(n, dtype=np.bool_)
+    d = np.empty(n)
+    xn = np.empty(n)
+    for _ in range(maxiter):
+        pg = 0.0
+        for i in range(n):
+            at_lo = x[i] <= lo[i] and g[i] > 0.0
+            at_hi = x[i] >= hi[i] and g[i] < 0.0
+            free[i] = not (at_lo or at_hi)
+            if free[i]:
+                pg = max(pg, abs(g[i]))
+        if pg < gtol:
+            break
+        dg = 0.0
+        for i in range(n):
+            d[i] = 0.0
+            if free[i]:
+                for j in range(n):
+                    if free[j]:
+                        d[i] -= H[i, j] * g[j]
+            dg += d[i] * g[i]
+        if dg >= 0.0:
+            H[:, :] = 0.0
+            dg = 0.0
+            for i in range(n):
+                H[i, i] = 1.0
+                d[i] = -g[i] if free[i] else 0.0
+                dg += d[i] * g[i]
+        t = 1.0
+        accepted = False
+        fn = f
+        gn = g
+        for _ls in range(40):
+            for i in range(n):
+                xn[i] = min(max(x[i] + t * d[i], lo[i]), hi[i])
+            fn, gn = ta_objective(xn, W, G, eps2)
+            nfev += 1
+            dec = 0.0
+            for i in range(n):
+                dec += g[i] * (xn[i] - x[i])
+            if fn <= f + 1e-4 * dec:
+                accepted = True
+                break
+            t *= 0.5
+        if not accepted:
+            break
+        s = xn - x
+        y = gn - g
+        sy = 0.0
+        for i in range(n):
+            sy += s[i] * y[i]
+        if sy > 1e-16:
+            Hy = H @ y
+            yHy = 0.0
+            for i in range(n):
+                yHy += y[i] * Hy[i]
+            for i in range(n):
+                for j in range(n):
+                    H[i, j] += ((sy + yHy) * s[i] * s[j]) / (sy * sy) - (
+                        Hy[i] * s[j] + s[i] * Hy[j]
+                    ) / sy
+        f_old = f
+        for i in range(n):
+            x[i] = xn[i]
+        f = fn
+        g = gn
+        if f_old - f <= ftol * max(1.0, abs(f)):
+            break
+    return x, f, nfev

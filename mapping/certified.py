@@ -1,0 +1,647 @@
+"""The certified map "cdiff": exact at the keypoints, a proven orientation-preserving
+diffeomorphism of all of R^3, with a low gradient. See `mapping/README.md`, "cdiff".
+
+    Phi = S_n o ... o S_1 o A,   A p = M p + b (det M > 0),   S_j(y) = y + d_j(y)
+    d_j(y) = sum_i W_ji exp(-|y - C_ji|^2 / (2 sigma_j^2))
+
+Each `d_j` interpolates (a fraction t_j of) the residuals of the keypoints where they stand
+after the previous steps, and its Lipschitz constant over all of R^3 is bounded from above by
+a branch and bound (`mapping._kernels_cdiff.lipschitz_bound`) to L_j < 1. Then S_j is a
+diffeomorphism (injective since |d(x) - d(y)| <= L_j |x - y| < |x - y|, onto by Banach's
+fixed point theorem, det(I + Dd) >= (1 - L_j)^3 > 0), and so is Phi, with
+
+    ||DPhi|| <= ||M|| prod(1 + L_j),   det DPhi >= det M prod (1 - L_j)^3 > 0.
+
+The keypoints move along straight lines to their goals (the residual of every keypoint shrinks
+by the same factor 1 - t_j per step), so the fit ends with an exact step (t = 1) in a few steps.
+
+Orientations (when given): `Psi(p, q) = exp(omega(p)) (x) q0 (x) q`, where q0 is the mean of
+the keypoint rotations `dst_q (x) conj(src_q)` and `omega` is a Gaussian RBF interpolant of the
+rotation vectors that remain, so Psi is exact at the keypoints and smooth in p.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Mapping
+from typing import Any, ClassVar
+
+import numpy as np
+
+from mapping import _kernels, quat, validate
+from mapping import _kernels_cdiff as _kc
+from mapping._report import measured_report
+from mapping.base import FitReport, Map
+from mapping.errors import MappingError
+from mapping.quality import lipschitz_lower_bound
+
+MIN_KEYPOINTS = 1
+
+#: branch-and-bound effort per step (boxes) before it settles for a looser, still valid bound
+_MAX_BOXES = 200_000
+#: grid per axis of the fit-time gradient estimate over the keypoints' padded bounding box
+_ESTIMATE_GRID = 6
+_AFFINES = ("similarity", "rigid", "affine", "auto")
+
+
+@dataclasses.dataclass(frozen=True)
+class Certificate:
+    """Why a `CertifiedMap` is an orientation-preserving diffeomorphism of R^3.
+
+    `step_lipschitz[j]` is a proven upper bound of the Lipschitz constant of step j's
+    displacement over all of R^3 (each < 1); `step_lipschitz_seen[j]` the largest value the
+    bound search met (so the bound is tight to `step_lipschitz[j] / step_lipschitz_seen[j]`).
+    `affine_det` > 0 and `affine_singular_values` describe the affine part. The global bounds
+    follow: `gradient_bound` >= sup ||J||, `det_lower_bound` <= inf det J (> 0), and
+    `inverse_gradient_bound` >= sup ||J^-1||.
+    """
+
+    affine_det: float
+    affine_singular_values: tuple[float, float, float]
+    step_lipschitz: tuple[float, ...]
+    step_lipschitz_seen: tuple[float, ...]
+    gradient_bound: float
+    det_lower_bound: float
+    inverse_gradient_bound: float
+    lipschitz_rel_tol: float
+    orientation_preserving: bool = True
+
+    @property
+    def valid(self) -> bool:
+        """The conditions of the proof hold (det > 0, every step's bound < 1)."""
+        return (
+            self.affine_det > 0
+            and all(0 <= L < 1 for L in self.step_lipschitz)
+            and self.det_lower_bound > 0
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["affine_singular_values"] = list(self.affine_singular_values)
+        d["step_lipschitz"] = list(self.step_lipschitz)
+        d["step_lipschitz_seen"] = list(self.step_lipschitz_seen)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> Certificate:
+        try:
+            return cls(
+                affine_det=float(d["affine_det"]),
+                affine_singular_values=tuple(float(x) for x in d["affine_singular_values"]),  # type: ignore[arg-type]
+                step_lipschitz=tuple(float(x) for x in d["step_lipschitz"]),
+                step_lipschitz_seen=tuple(float(x) for x in d["step_lipschitz_seen"]),
+                gradient_bound=float(d["gradient_bound"]),
+                det_lower_bound=float(d["det_lower_bound"]),
+                inverse_gradient_bound=float(d["inverse_gradient_bound"]),
+                lipschitz_rel_tol=float(d["lipschitz_rel_tol"]),
+                orientation_preserving=bool(d.get("orientation_preserving", True)),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise MappingError(f"d: malformed cdiff certificate ({exc})") from None
+
+
+def make_certificate(M: np.ndarray, L: np.ndarray, seen: np.ndarray, rel_tol: float) -> Certificate:
+    """The certificate of `y -> M y + b` followed by steps with Lipschitz bounds L (S,)."""
+    sv = np.linalg.svd(M, compute_uv=False)
+    det = float(np.linalg.det(M))
+    L = np.asarray(L, dtype=float)
+    return Certificate(
+        affine_det=det,
+        affine_singular_values=(float(sv[0]), float(sv[1]), float(sv[2])),
+        step_lipschitz=tuple(float(x) for x in L),
+        step_lipschitz_seen=tuple(float(x) for x in seen),
+        gradient_bound=float(sv[0] * np.prod(1.0 + L)),
+        det_lower_bound=float(det * np.prod((1.0 - L) ** 3)),
+        inverse_gradient_bound=float(1.0 / (sv[2] * np.prod(1.0 - L))) if sv[2] > 0 else math.inf,
+        lipschitz_rel_tol=float(rel_tol),
+    )
+
+
+# -- numpy reference evaluation ---------------------------------------------------------------
+def position_numpy(
+    X: np.ndarray, M: np.ndarray, b: np.ndarray, C: np.ndarray, W: np.ndarray, c2: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (N, 3) and Jacobians (N, 3, 3) of X (N, 3): the vectorised reference."""
+    Y = X @ M.T + b
+    J = np.broadcast_to(M, (X.shape[0], 3, 3)).copy()
+    for s in range(C.shape[0]):
+        E = Y[:, None, :] - C[s][None, :, :]  # (N, K, 3)
+        k = np.exp(-c2[s] * np.einsum("nkj,nkj->nk", E, E))  # (N, K)
+        G = (-2.0 * c2[s]) * k[..., None] * E  # gradients of the kernels (N, K, 3)
+        D = np.einsum("ka,nkb->nab", W[s], G)
+        J = J + D @ J
+        Y = Y + k @ W[s]
+    return Y, J
+
+
+def orientation_numpy(
+    X: np.ndarray, Q: np.ndarray, P: np.ndarray, Om: np.ndarray, c2: float, q0: np.ndarray
+) -> np.ndarray:
+    """Psi(X (N, 3), Q (N, 4)) = exp(omega(X)) (x) q0 (x) Q: the vectorised reference."""
+    E = X[:, None, :] - P[None, :, :]
+    k = np.exp(-c2 * np.einsum("nkj,nkj->nk", E, E))
+    omega = k @ Om
+    out = quat.mul(quat.from_rotvec(omega), quat.mul(np.broadcast_to(q0, Q.shape), Q))
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+
+# -- the map ----------------------------------------------------------------------------------
+class CertifiedMap(Map):
+    """`Phi = S_n o ... o S_1 o (M p + b)` with a `Certificate` in `report.certificate`."""
+
+    kind: ClassVar[str] = "cdiff"
+
+    def __init__(
+        self,
+        *,
+        method: str,
+        src: np.ndarray,
+        dst: np.ndarray,
+        report: FitReport,
+        M: np.ndarray,
+        b: np.ndarray,
+        C: np.ndarray,
+        W: np.ndarray,
+        sigma: np.ndarray,
+        orientation: Mapping[str, Any] | None,
+    ) -> None:
+        super().__init__(method=method, src=src, dst=dst, report=report)
+        self.M = np.ascontiguousarray(M, dtype=float).reshape(3, 3)
+        self.b = np.ascontiguousarray(b, dtype=float).reshape(3)
+        self.sigma = np.ascontiguousarray(sigma, dtype=float).reshape(-1)
+        S = self.sigma.shape[0]
+        K = self.src.shape[0]
+        self.C = np.ascontiguousarray(C, dtype=float).reshape(S, K if S else 0, 3)
+        self.W = np.ascontiguousarray(W, dtype=float).reshape(S, K if S else 0, 3)
+        self.c2 = 0.5 / self.sigma**2 if S else np.zeros(0)
+        self.Minv = np.linalg.inv(self.M)
+        self._ori = None
+        if orientation is not None:
+            self._ori = (
+                np.ascontiguousarray(orientation["centres"], dtype=float).reshape(-1, 3),
+                np.ascontiguousarray(orientation["rotvecs"], dtype=float).reshape(-1, 3),
+                0.5 / float(orientation["sigma_m"]) ** 2,
+                np.ascontiguousarray(orientation["q0"], dtype=float).reshape(4),
+                float(orientation["sigma_m"]),
+            )
+        for a in (self.M, self.b, self.C, self.W, self.c2, self.Minv):
+            a.setflags(write=False)
+
+    @property
+    def certificate(self) -> Certificate:
+        return self.report.certificate
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.sigma.shape[0])
+
+    @property
+    def maps_orientation(self) -> bool:
+        return self._ori is not None
+
+    # -- evaluation -----------------------------------------------------------------------
+    def _eval(self, P: np.ndarray, want_jac: bool) -> tuple[np.ndarray, np.ndarray]:
+        if not _kernels.enabled():
+            return position_numpy(P, self.M, self.b, self.C, self.W, self.c2)
+        P = np.ascontiguousarray(P, dtype=float)
+        Y = np.empty_like(P)
+        J = np.empty((P.shape[0] if want_jac else 0, 3, 3))
+        _kc.kernels()["eval_points"](P, self.M, self.b, self.C, self.W, self.c2, want_jac, Y, J)
+        return Y, J
+
+    def _position(self, P: np.ndarray) -> np.ndarray:
+        return self._eval(P, False)[0]
+
+    def _jacobian(self, P: np.ndarray) -> np.ndarray:
+        return self._eval(P, True)[1]
+
+    def _orientation(self, P: np.ndarray, Q: np.ndarray) -> np.ndarray:
+        if self._ori is None:
+            return Q
+        cen, om, c2, q0, _ = self._ori
+        if not _kernels.enabled():
+            return orientation_numpy(P, Q, cen, om, c2, q0)
+        out = np.empty((P.shape[0], 4))
+        _kc.kernels()["eval_orientation"](
+            np.ascontiguousarray(P, dtype=float), np.ascontiguousarray(Q, dtype=float),
+            cen, om, c2, q0, out,
+        )
+        return out
+
+    def _position1(self, p: np.ndarray) -> np.ndarray:
+        return self._position(p[None, :])[0]
+
+    def _pose1(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        P = p[None, :]
+        return self._position(P)[0], self._orientation(P, q[None, :])[0]
+
+    def reference(self, P: np.ndarray, Q: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+        """The numpy reference: (positions (N, 3), Jacobians (N, 3, 3)[, orientations (N, 4)])."""
+        P = np.asarray(P, dtype=float).reshape(-1, 3)
+        Y, J = position_numpy(P, self.M, self.b, self.C, self.W, self.c2)
+        if Q is None:
+            return Y, J
+        Q = quat.normalize(np.asarray(Q, dtype=float).reshape(-1, 4))
+        if self._ori is None:
+            return Y, J, Q
+        cen, om, c2, q0, _ = self._ori
+        return Y, J, orientation_numpy(P, Q, cen, om, c2, q0)
+
+    def inverse_position(
+        self, p_hat: Any, *, p0: Any = None, max_iterations: int = 100
+    ) -> np.ndarray:
+        """The primary position(s) mapped to `p_hat`, step by step in reverse order.
+
+        Every step is a contraction-perturbed identity (the certificate), so each step's
+        preimage is unique and found by Newton with a fixed-point fallback; the whole map is
+        onto R^3, so every `p_hat` has exactly one preimage. `p0` is accepted for interface
+        compatibility and ignored.
+        """
+        Y, single = validate.as_points("p_hat", p_hat)
+        validate.count("max_iterations", max_iterations, minimum=1)
+        X = np.empty_like(Y)
+        tol = 1e-13
+        if _kernels.enabled():
+            failed = _kc.kernels()["invert_points"](
+                np.ascontiguousarray(Y), self.Minv, self.b, self.C, self.W, self.c2, tol,
+                int(max_iterations), X,
+            )
+        else:
+            failed = _kc.python_kernels()["invert_points"](
+                np.ascontiguousarray(Y), self.Minv, self.b, self.C, self.W, self.c2, tol,
+                int(max_iterations), X,
+            )
+        res = np.linalg.norm(self._position(X) - Y, axis=1)
+        if failed or not (res <= self.inverse_tol_m).all():
+            # polish with the generic damped Newton (quadratic near the solution)
+            return super().inverse_position(Y[0] if single else Y, p0=X[0] if single else X)
+        return X[0] if single else X
+
+    # -- serialisation --------------------------------------------------------------------
+    def _params(self) -> dict[str, Any]:
+        ori = None
+        if self._ori is not None:
+            cen, om, _, q0, sig = self._ori
+            ori = {"centres": cen.tolist(), "rotvecs": om.tolist(), "sigma_m": sig, "q0": q0.tolist()}
+        return {
+            "M": self.M.tolist(),
+            "b": self.b.tolist(),
+            "centres": self.C.tolist(),
+            "weights": self.W.tolist(),
+            "sigma_m": self.sigma.tolist(),
+            "orientation": ori,
+            "certificate": self.certificate.to_dict(),
+        }
+
+    @classmethod
+    def _from_params(cls, params: Mapping[str, Any], **envelope: Any) -> CertifiedMap:
+        try:
+            cert = Certificate.from_dict(params["certificate"])
+            report = dataclasses.replace(envelope.pop("report"), certificate=cert)
+            m = cls(
+                report=report,
+                M=np.asarray(params["M"], dtype=float),
+                b=np.asarray(params["b"], dtype=float),
+                C=np.asarray(params["centres"], dtype=float),
+                W=np.asarray(params["weights"], dtype=float),
+                sigma=np.asarray(params["sigma_m"], dtype=float),
+                orientation=params.get("orientation"),
+                **envelope,
+            )
+        except (KeyError, TypeError, ValueError, np.linalg.LinAlgError) as exc:
+            raise MappingError(f"d: malformed cdiff parameters ({exc})") from None
+        if not cert.valid or not (
+            np.isfinite(m.M).all() and np.isfinite(m.W).all() and (m.sigma > 0).all()
+        ):
+            raise MappingError("d: the cdiff certificate or parameters are invalid")
+        return m
+
+
+# -- fitting ----------------------------------------------------------------------------------
+def _similarity(P: np.ndarray, G: np.ndarray, scale: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Best rotation (det +1) [and scale] in least squares (Umeyama), any K >= 1."""
+    mp, mg = P.mean(0), G.mean(0)
+    X, Y = P - mp, G - mg
+    var = float((X**2).sum())
+    if P.shape[0] < 2 or var <= 0:
+        return np.eye(3), mg - mp
+    U, S, Vt = np.linalg.svd(Y.T @ X)
+    d = np.ones(3)
+    if np.linalg.det(U @ Vt) < 0:
+        d[2] = -1.0
+    R = U @ np.diag(d) @ Vt
+    s = float((S * d).sum() / var) if scale else 1.0
+    if not (s > 0 and math.isfinite(s)):
+        s = 1.0
+    M = s * R
+    return M, mg - M @ mp
+
+
+def _least_squares_affine(P: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The least-squares affine map when it is well-posed and orientation-preserving."""
+    if P.shape[0] < 4:
+        return None
+    mp, mg = P.mean(0), G.mean(0)
+    X, Y = P - mp, G - mg
+    sv = np.linalg.svd(X, compute_uv=False)
+    if sv[2] < 1e-3 * sv[0]:
+        return None  # (nearly) coplanar: the affine fit is rank-deficient
+    Mt, *_ = np.linalg.lstsq(X, Y, rcond=None)
+    M = Mt.T
+    if np.linalg.det(M) <= 0:
+        return None
+    return M, mg - M @ mp
+
+
+def _nn_scale(Q: np.ndarray) -> float:
+    """Median nearest-neighbour distance of the points (the kernel width's unit)."""
+    D = np.sqrt(((Q[:, None, :] - Q[None, :, :]) ** 2).sum(-1))
+    np.fill_diagonal(D, np.inf)
+    return float(np.median(D.min(1)))
+
+
+@dataclasses.dataclass
+class _Steps:
+    M: np.ndarray
+    b: np.ndarray
+    C: list[np.ndarray]
+    W: list[np.ndarray]
+    sigma: list[float]
+    L: list[float]
+    seen: list[float]
+    converged: bool
+
+
+def _fit_steps(
+    P: np.ndarray,
+    G: np.ndarray,
+    M: np.ndarray,
+    b: np.ndarray,
+    *,
+    width: float,
+    mu: float,
+    tol_m: float,
+    max_iterations: int,
+    bound: Any,
+) -> _Steps:
+    """Interpolating steps after the affine part until every keypoint is within tol_m.
+
+    `bound(Q, W, sigma) -> (upper, seen)` bounds the Lipschitz constant of a step (the
+    certified branch and bound, or a sampled estimate when only ranking candidates).
+    """
+    Q = P @ M.T + b
+    out = _Steps(M, b, [], [], [], [], [], False)
+    K = P.shape[0]
+    for _ in range(max_iterations + 1):
+        R = G - Q
+        if np.sqrt((R**2).sum(1)).max() <= tol_m:
+            out.converged = True
+            break
+        if len(out.sigma) == max_iterations or K < 2:
+            break
+        sigma = width * _nn_scale(Q)
+        D2 = ((Q[:, None, :] - Q[None, :, :]) ** 2).sum(-1)
+        Kmat = np.exp(-D2 / (2.0 * sigma**2))
+        try:
+            Wt = np.linalg.solve(Kmat, R)
+        except np.linalg.LinAlgError:
+            break
+        if not np.isfinite(Wt).all():
+            break
+        Ub, seen = bound(np.ascontiguousarray(Q), np.ascontiguousarray(Wt), sigma)
+        t = 1.0 if Ub <= mu else mu / Ub
+        W = t * Wt
+        out.C.append(Q.copy())
+        out.W.append(W)
+        out.sigma.append(sigma)
+        out.L.append(min(Ub, mu) if t == 1.0 else mu)
+        out.seen.append(t * seen)
+        # the keypoints where the step really sends them (not the ideal Q + t R)
+        Q = Q + Kmat @ W
+    return out
+
+
+def _build(
+    P: np.ndarray,
+    G: np.ndarray,
+    st: _Steps,
+    rel_tol: float,
+    report: FitReport,
+    orientation: Mapping[str, Any] | None,
+) -> CertifiedMap:
+    K = P.shape[0]
+    S = len(st.sigma)
+    cert = make_certificate(st.M, np.array(st.L), np.array(st.seen), rel_tol)
+    return CertifiedMap(
+        method="cdiff",
+        src=P,
+        dst=G,
+        report=dataclasses.replace(report, certificate=cert),
+        M=st.M,
+        b=st.b,
+        C=np.array(st.C).reshape(S, K, 3) if S else np.zeros((0, K, 3)),
+        W=np.array(st.W).reshape(S, K, 3) if S else np.zeros((0, K, 3)),
+        sigma=np.array(st.sigma),
+        orientation=orientation,
+    )
+
+
+def _estimate_points(P: np.ndarray) -> np.ndarray:
+    """Where the fit estimates the max gradient: a grid over the keypoints' padded box."""
+    lo, hi = P.min(0), P.max(0)
+    ext = max(float((hi - lo).max()), 1e-3)
+    lo = lo - 0.1 * ext
+    hi = hi + 0.1 * ext
+    axes = [np.linspace(lo[i], hi[i], _ESTIMATE_GRID) for i in range(3)]
+    X = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    return np.concatenate([X, P])
+
+
+def _gradient_estimate(m: CertifiedMap, X: np.ndarray) -> float:
+    if _kernels.enabled():
+        return float(_kc.kernels()["max_gradient"](X, m.M, m.b, m.C, m.W, m.c2))
+    J = m._jacobian(X)
+    return float(np.linalg.norm(J, 2, axis=(1, 2)).max())
+
+
+def _fit_orientation(
+    P: np.ndarray, sq: np.ndarray, dq: np.ndarray, width: float
+) -> dict[str, Any]:
+    """Psi's parameters: q0 = mean keypoint rotation, omega = RBF of what remains (exact)."""
+    delta = quat.canonical(quat.mul(dq, quat.conj(sq)))  # (K, 4)
+    # the chordal mean (Markley): the top eigenvector of sum q q^T is sign-invariant
+    _, vecs = np.linalg.eigh(delta.T @ delta)
+    q0 = quat.canonical(vecs[:, -1])
+    rest = quat.mul(delta, quat.conj(np.broadcast_to(q0, delta.shape)))
+    rv = quat.to_rotvec(rest)  # angles in [0, pi]
+    K = P.shape[0]
+    sigma = width * _nn_scale(P) if K > 1 else 1.0
+    if K > 1:
+        D2 = ((P[:, None, :] - P[None, :, :]) ** 2).sum(-1)
+        om = np.linalg.solve(np.exp(-D2 / (2.0 * sigma**2)), rv)
+    else:
+        om = rv
+    return {"centres": P.tolist(), "rotvecs": om.tolist(), "sigma_m": float(sigma), "q0": q0.tolist()}
+
+
+def fit_cdiff(
+    src: np.ndarray,
+    dst: np.ndarray,
+    src_wxyz: np.ndarray | None = None,
+    dst_wxyz: np.ndarray | None = None,
+    *,
+    tol_m: float = 1e-5,
+    max_iterations: int = 100,
+    mu: float = 0.9,
+    width: float | str = "auto",
+    affine: str = "auto",
+    max_gradient: float | None = None,
+    orientation_width: float = 1.0,
+    lipschitz_rel_tol: float = 0.25,
+) -> CertifiedMap:
+    """Fit the certified map (see the module docstring and `mapping/README.md`).
+
+    Options: `tol_m` largest keypoint error [m] at which the steps stop; `max_iterations`
+    most steps; `mu` in (0, 1), the largest certified Lipschitz constant of one step;
+    `width` kernel width in units of the keypoints' median nearest-neighbour distance, or
+    "auto" (the lowest estimated gradient of 0.75, 1 and 1.5); `affine` "similarity",
+    "rigid", "affine" (least squares, when orientation-preserving) or "auto" (the best);
+    `max_gradient` (None: no limit) the steepest map the operator accepts: if the exact map's
+    estimated max gradient exceeds it, the best map under the limit is returned, with its
+    residual errors and `details["limited"] = True`; `orientation_width` Psi's kernel width
+    (same unit as `width`); `lipschitz_rel_tol` how tight (relative) the certified bound
+    must be before a step is scaled down by it.
+    """
+    t0 = time.perf_counter()
+    P, G, sq, dq = validate.common_inputs(src, dst, src_wxyz, dst_wxyz)
+    tol_m = validate.positive("tol_m", tol_m)
+    max_iterations = validate.count("max_iterations", max_iterations, minimum=1)
+    mu = validate.positive("mu", mu, upper=1.0)
+    if isinstance(width, str):
+        validate.choice("width", width, ("auto",))
+        widths = (1.0, 0.75, 1.5)
+    else:
+        widths = (validate.positive("width", width),)
+    affine = validate.choice("affine", affine, _AFFINES)
+    limit = None if max_gradient is None else validate.positive("max_gradient", max_gradient)
+    orientation_width = validate.positive("orientation_width", orientation_width)
+    rel_tol = validate.positive("lipschitz_rel_tol", lipschitz_rel_tol)
+    kern = _kc.kernels() if _kernels.enabled() else _kc.python_kernels()
+    lip, sample = kern["lipschitz_bound"], kern["lipschitz_sample"]
+
+    def certified(Q: np.ndarray, W: np.ndarray, sigma: float) -> tuple[float, float]:
+        upper, seen, _ = lip(Q, W, sigma, rel_tol, mu, _MAX_BOXES)
+        return upper, seen
+
+    def sampled(Q: np.ndarray, W: np.ndarray, sigma: float) -> tuple[float, float]:
+        v = sample(Q, W, sigma)
+        return v, v
+
+    affines: list[tuple[str, tuple[np.ndarray, np.ndarray]]] = []
+    if affine in ("similarity", "auto"):
+        affines.append(("similarity", _similarity(P, G, scale=True)))
+    if affine in ("rigid", "auto") and P.shape[0] >= 2:
+        affines.append(("rigid", _similarity(P, G, scale=False)))
+    if affine in ("affine", "auto"):
+        ls = _least_squares_affine(P, G)
+        if ls is not None:
+            affines.append(("affine", ls))
+        elif affine == "affine":
+            affines.append(("similarity", _similarity(P, G, scale=True)))
+    if not affines:
+        affines.append(("rigid", _similarity(P, G, scale=False)))
+
+    ori = None if sq is None else _fit_orientation(P, sq, dq, orientation_width)
+    X = _estimate_points(P)
+    blank = FitReport("cdiff", 0.0, 0.0, (), 0, False, 0.0)
+
+    def attempt(goal: np.ndarray, Mb: tuple[np.ndarray, np.ndarray], w: float, bound: Any):
+        st = _fit_steps(P, goal, *Mb, width=w, mu=mu, tol_m=tol_m,
+                        max_iterations=max_iterations, bound=bound)
+        m = _build(P, G, st, rel_tol, blank, ori)
+        return m, st, _gradient_estimate(m, X)
+
+    # rank the candidates with sampled step bounds (fast), then fit the best one certified
+    cands = [(name, Mb, w) for name, Mb in affines
+             for w in (widths if P.shape[0] >= 3 else widths[:1])]
+    if len(cands) > 1:
+        ranked = []
+        for i, (_, Mb, w) in enumerate(cands):
+            _, st, g = attempt(G, Mb, w, sampled)
+            ranked.append((not st.converged, g, i))
+        name, Mb, w = cands[min(ranked)[2]]
+    else:
+        name, Mb, w = cands[0]
+    m, st, g_exact = attempt(G, Mb, w, certified)
+
+    def attempt_certified(goal, Mb, w):
+        return attempt(goal, Mb, w, certified)
+
+    details: dict[str, Any] = {
+        "affine": name,
+        "width": w,
+        "sigma_m": [float(s) for s in st.sigma],
+        "gradient_estimate": g_exact,
+        "lipschitz_lower_bound": lipschitz_lower_bound(P, G),
+        "limited": False,
+    }
+    message = ""
+    goal = G
+    if limit is not None and g_exact > limit:
+        m, st, goal, g_lim, blend = _limited(P, G, limit, Mb, w, attempt_certified)
+        details.update(limited=True, blend=blend, gradient_estimate=g_lim,
+                       exact_gradient_estimate=g_exact, affine=name)
+        message = (
+            f"an exact map would need a max gradient of about {g_exact:.3g} (estimated), above "
+            f"max_gradient={limit:g}; returned the best map under the limit, which moves the "
+            f"keypoints {blend:.0%} of the way from the affine fit to their goals"
+        )
+    elif not st.converged:
+        message = (
+            f"the keypoints need a steep map (Lipschitz lower bound "
+            f"{details['lipschitz_lower_bound']:.3g}); not within tol_m after "
+            f"{max_iterations} steps: raise max_iterations or set max_gradient"
+        )
+    rep = measured_report(
+        m, "cdiff", G, sq, dq, iterations=m.n_steps,
+        converged=st.converged and not details["limited"], tol_m=math.inf, tol_rad=None, t0=t0,
+        message=message, details=details,
+    )
+    if rep.error_max_m > tol_m * 1.000001 and not details["limited"]:
+        rep = dataclasses.replace(rep, converged=False)
+    rep = dataclasses.replace(rep, certificate=m.certificate, fit_s=time.perf_counter() - t0)
+    out = CertifiedMap(
+        method="cdiff", src=P, dst=G, report=rep, M=m.M, b=m.b, C=m.C, W=m.W,
+        sigma=m.sigma, orientation=ori,
+    )
+    if not np.isfinite(out._position(P)).all():
+        raise MappingError("src: cdiff produced a non-finite map (degenerate keypoints)")
+    return out
+
+
+def _limited(P, G, limit, Mb, w, attempt):
+    """The best map under a gradient limit: bisect the share of the way from the affine fit's
+    image of the keypoints to their goals (the affine part is scaled down if it alone is too
+    steep)."""
+    M, b = Mb
+    smax = float(np.linalg.svd(M, compute_uv=False)[0])
+    if smax > limit:
+        c = P.mean(0)
+        M = M * (0.999 * limit / smax)
+        b = G.mean(0) - M @ c
+    base = P @ M.T + b
+    lo, hi = 0.0, 1.0
+    m, st, g = attempt(base, (M, b), w)
+    best = (m, st, base, g, 0.0)
+    for _ in range(8):
+        mid = 0.5 * (lo + hi)
+        goal = base + mid * (G - base)
+        m, st, g = attempt(goal, (M, b), w)
+        if g <= limit:
+            lo = mid
+            best = (m, st, goal, g, mid)
+        else:
+            hi = mid
+    return best

@@ -1,0 +1,136 @@
+"""`create_app(settings)`: the composition root of replica.
+
+Builds the store, the services and the routers; the lifespan opens the store, loads the demo
+on first start, and starts the control loop and the UI when the settings ask for them.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+
+from server import runtime as rt
+from server.auth import resolve_token
+from server.http_errors import install_error_handlers
+from server.middleware import BodyLimit
+from server.services import (
+    MapService,
+    MapServiceConfig,
+    Services,
+    TeleopConfig,
+    TeleopService,
+    WorkspaceService,
+)
+from server.settings import Settings
+from server.store import Store
+
+log = logging.getLogger(__name__)
+
+API_PREFIX = "/api/v1"
+# Owned by the capture work; included when present (an explicit list, not a scan).
+OPTIONAL_ROUTERS = ("server.routes.capture", "server.routes.cameras")
+ROUTERS = ("server.routes.workspaces", "server.routes.maps", "server.routes.teleop")
+
+
+def build_services(settings: Settings) -> Services:
+    """The store (not yet open) and the services, wired from the settings."""
+    token, _ = resolve_token(settings)
+    store = Store(settings.db_path)
+    workspaces = WorkspaceService(store)
+    box_lo, box_hi = tuple(settings.control.workspace_lo_m), tuple(settings.control.workspace_hi_m)
+    maps = MapService(
+        store,
+        workspaces,
+        MapServiceConfig(
+            default_method=settings.default_method,
+            box_lo_m=box_lo,
+            box_hi_m=box_hi,
+            quality_spacing_m=settings.quality_spacing_m,
+            fit_workers=settings.fit_workers,
+        ),
+    )
+    teleop = TeleopService(
+        store,
+        workspaces,
+        maps,
+        TeleopConfig(
+            primary_robot=settings.primary_robot,
+            box_lo_m=box_lo,
+            box_hi_m=box_hi,
+            max_gradient=settings.control.max_gradient,
+        ),
+    )
+    return Services(
+        settings=settings,
+        store=store,
+        workspaces=workspaces,
+        maps=maps,
+        teleop=teleop,
+        runtime=rt.Runtime(),
+        token=token,
+    )
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The replica FastAPI app for `settings` (defaults: `load_settings()`)."""
+    if settings is None:
+        from server.settings import load_settings
+
+        settings = load_settings()
+    services = build_services(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        services.store.open()
+        try:
+            if settings.demo:
+                from server.demo import load_demo
+
+                load_demo(services)
+            if settings.loop:
+                rt.start_loop(settings, services, services.runtime)
+            if settings.ui:
+                rt.start_ui(settings, services, services.runtime)
+            yield
+        finally:
+            rt.stop(services.runtime, services)
+            services.store.close()
+
+    app = FastAPI(
+        title="replica",
+        version="1.0.0",
+        summary="Teleoperation server: workspaces, fitted maps, pose evaluation, teleop state.",
+        lifespan=lifespan,
+        separate_input_output_schemas=False,
+    )
+    app.state.services = services
+    install_error_handlers(app)
+    from server.routes import health, stream
+
+    app.include_router(health.router)
+    app.include_router(stream.router, prefix=API_PREFIX)
+    for module in ROUTERS:
+        app.include_router(importlib.import_module(module).router, prefix=API_PREFIX)
+    for module in OPTIONAL_ROUTERS:
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as exc:
+            if exc.name != module:
+                raise
+            log.info("%s is not installed; its routes are absent", module)
+            continue
+        app.include_router(mod.router, prefix=API_PREFIX)
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["*"],
+            allow_headers=["Authorization", "Content-Type"],
+        )
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    return app

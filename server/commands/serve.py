@@ -1,0 +1,153 @@
+"""`replica serve`: the REST API (uvicorn), the operator UI and the control loop.
+
+Prints the REST URL, the UI URL and, when it was just generated, the API token, once.
+SIGINT/SIGTERM shut down gracefully: requests finish, the loop stops the arms, the store
+closes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import socket
+import sys
+from pathlib import Path
+from typing import Any
+
+from server.errors import SettingsError
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    add = parser.add_argument
+    add("--host", help="REST bind address (default 127.0.0.1)")
+    add("--port", type=int, help="REST port (default 8000; 0 picks a free one)")
+    add("--ui-port", type=int, help="operator UI port (default 8080)")
+    add("--data-dir", type=Path, help="database and token folder (default ./data)")
+    add("--config", type=Path, help="TOML settings file")
+    add("--no-ui", action="store_true", help="do not start the operator UI")
+    add("--no-loop", action="store_true", help="do not start the control loop and backend")
+    add("--no-demo", action="store_true", help="do not preload the demo cell on first start")
+    add("--backend", choices=["mujoco", "zenoh"], help="robot backend (default mujoco)")
+    add("--zenoh-connect", action="append", metavar="EP", help="Zenoh endpoint to connect to")
+    add("--zenoh-listen", action="append", metavar="EP", help="Zenoh endpoint to listen on")
+    add("--zenoh-config", type=Path, metavar="FILE", help="Zenoh JSON5 configuration file")
+    add("--log-level", choices=["debug", "info", "warning", "error"], help="log level")
+
+
+def settings_from_args(args: argparse.Namespace) -> Any:
+    """Settings from the flags (unset flags fall through to env, TOML, defaults)."""
+    from pydantic import ValidationError
+
+    from server.settings import load_settings
+
+    overrides: dict[str, Any] = {
+        "host": args.host,
+        "port": args.port,
+        "ui_port": args.ui_port,
+        "data_dir": args.data_dir,
+        "config": args.config,
+        "backend": args.backend,
+        "log_level": args.log_level,
+        "ui": False if args.no_ui else None,
+        "loop": False if args.no_loop else None,
+        "demo": False if args.no_demo else None,
+    }
+    zenoh = {
+        "connect": args.zenoh_connect,
+        "listen": args.zenoh_listen,
+        "config_file": args.zenoh_config,
+    }
+    zenoh = {k: v for k, v in zenoh.items() if v is not None}
+    if zenoh:
+        overrides["zenoh"] = zenoh
+    try:
+        return load_settings(**overrides)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first.get("loc", ())) or "settings"
+        raise SettingsError(f"{where}: {first.get('msg')}") from None
+
+
+def bind_socket(host: str, port: int) -> socket.socket:
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise SettingsError(f"port: cannot listen on {host}:{port}: {exc.strerror}") from None
+    sock.listen(2048)
+    sock.set_inheritable(True)
+    return sock
+
+
+def run(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from server.app import create_app
+    from server.auth import resolve_token, token_path
+
+    settings = settings_from_args(args)
+    logging.basicConfig(
+        level=settings.log_level.upper(),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    token, generated = resolve_token(settings)
+    app = create_app(settings)
+    sock = bind_socket(settings.host, settings.port)
+    host, port = sock.getsockname()[:2]
+    shown = f"[{host}]" if ":" in host else host
+    config = uvicorn.Config(
+        app,
+        log_level=settings.log_level,
+        access_log=settings.log_level == "debug",
+        lifespan="on",
+        timeout_graceful_shutdown=5,
+        ws_ping_interval=20,
+    )
+    server = uvicorn.Server(config)
+
+    async def announce() -> None:
+        while not server.started and not server.should_exit:
+            await asyncio.sleep(0.02)
+        if not server.started:
+            return
+        rt = app.state.services.runtime
+        lines = [
+            f"replica: REST http://{shown}:{port}/api/v1  (OpenAPI http://{shown}:{port}/docs)"
+        ]
+        if not settings.ui:
+            lines.append("replica: UI   off (--no-ui)")
+        else:
+            lines.append(f"replica: UI   {rt.ui_url or 'not started (see the log)'}")
+        if not settings.loop:
+            lines.append("replica: loop off (--no-loop)")
+        elif rt.loop is None:
+            lines.append("replica: loop not started (see the log)")
+        if generated:
+            lines.append(f"replica: API token {token}")
+            lines.append(f"replica: (stored in {token_path(settings)}, mode 0600; shown only now)")
+        elif settings.api_token:
+            lines.append("replica: API token from REPLICA_API_TOKEN")
+        else:
+            lines.append(f"replica: API token in {token_path(settings)}")
+        print("\n".join(lines), flush=True)
+
+    async def main() -> None:
+        task = asyncio.create_task(announce())
+        try:
+            await server.serve(sockets=[sock])
+        finally:
+            task.cancel()
+
+    try:
+        asyncio.run(main())
+    finally:
+        sock.close()
+    return 0 if server.started else 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(run(argparse.Namespace()))

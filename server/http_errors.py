@@ -1,0 +1,125 @@
+"""Every 4xx (and the rare 5xx) as `{"error": {"code", "message", "field"}}`."""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from mapping.errors import MappingError, ReplicaError
+from server.errors import ServerError
+
+log = logging.getLogger(__name__)
+
+_CODES = {
+    400: "bad_request",
+    401: "unauthorized",
+    403: "forbidden",
+    404: "not_found",
+    405: "method_not_allowed",
+    406: "not_acceptable",
+    409: "conflict",
+    413: "payload_too_large",
+    415: "unsupported_media_type",
+    422: "validation_error",
+}
+
+
+def error_response(
+    status: int,
+    code: str,
+    message: str,
+    field: str | None = None,
+    headers: dict[str, str] | None = None,
+    **extra: Any,
+) -> JSONResponse:
+    body: dict[str, Any] = {"error": {"code": code, "message": message, "field": field, **extra}}
+    return JSONResponse(body, status_code=status, headers=headers)
+
+
+def _loc_field(loc: tuple[Any, ...]) -> str | None:
+    parts = [str(p) for p in loc]
+    if parts and parts[0] in ("body", "query", "path", "header"):
+        parts = parts[1:]
+    # Union bodies add the model name to the location; drop it for a clean path.
+    parts = [p for p in parts if not _is_model(p)]
+    return ".".join(parts) or None
+
+
+def _is_model(part: Any) -> bool:
+    # Model names are CamelCase; fields such as `K` or `T_workspace_camera` are not models.
+    return (
+        isinstance(part, str)
+        and part[:1].isupper()
+        and part.isidentifier()
+        and len(part) > 1
+        and "_" not in part
+    )
+
+
+def _best_branch(errors: list[Any]) -> list[Any]:
+    """For a union body, the errors of the branch the client most likely meant: the one with
+    the fewest missing or unexpected top-level fields."""
+    groups: dict[str, list[Any]] = {}
+    for e in errors:
+        loc = tuple(e.get("loc", ()))
+        key = loc[1] if len(loc) > 1 and _is_model(loc[1]) else ""
+        groups.setdefault(key, []).append(e)
+    if len(groups) < 2:
+        return errors
+
+    def misfit(group: list[Any]) -> int:
+        return sum(
+            1
+            for e in group
+            if e.get("type") in ("missing", "extra_forbidden") and len(e.get("loc", ())) <= 3
+        )
+
+    return min(groups.values(), key=misfit)
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(ServerError)
+    async def _server_error(request: Request, exc: ServerError) -> JSONResponse:
+        return error_response(exc.status, exc.code, exc.message, exc.field)
+
+    @app.exception_handler(MappingError)
+    async def _mapping_error(request: Request, exc: MappingError) -> JSONResponse:
+        return error_response(422, "validation_error", str(exc))
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = exc.errors()
+        if not errors:
+            return error_response(422, "validation_error", "invalid request")
+        errors = _best_branch(errors)
+        first = errors[0]
+        if any(e.get("type") == "json_invalid" for e in errors):
+            first = next(e for e in errors if e.get("type") == "json_invalid")
+        field = _loc_field(tuple(first.get("loc", ())))
+        msg = str(first.get("msg", "invalid value"))
+        details = [
+            {"field": _loc_field(tuple(e.get("loc", ()))), "message": str(e.get("msg", ""))}
+            for e in errors[:20]
+        ]
+        message = f"{field}: {msg}" if field else msg
+        return error_response(422, "validation_error", message, field, details=details)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        code = _CODES.get(exc.status_code, "error")
+        message = exc.detail if isinstance(exc.detail, str) else code.replace("_", " ")
+        return error_response(exc.status_code, code, message, headers=exc.headers)
+
+    @app.exception_handler(ReplicaError)
+    async def _replica_error(request: Request, exc: ReplicaError) -> JSONResponse:
+        return error_response(409, "conflict", str(exc))
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unexpected error on %s %s", request.method, request.url.path)
+        return error_response(500, "internal", f"internal error: {type(exc).__name__}")

@@ -1,0 +1,1 @@
+"""FastAPI routers, one module per resource (mounted under /api/v1 by `create_app`)."""

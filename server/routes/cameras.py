@@ -1,0 +1,128 @@
+"""`/cameras`: the camera registry (intrinsics, distortion, extrinsics per named camera)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, Path, Query, Response
+from pydantic import BaseModel, ConfigDict, Field
+
+from server import camera_store as cs
+from server.errors import ConflictError, InvalidInputError
+from server.routes.deps import AUTH, errors, services
+from server.schemas import Name
+from server.services import Services
+from server.validation import NAME_PATTERN
+from sim.capture import CameraModel, CaptureError
+
+router = APIRouter(prefix="/cameras", tags=["cameras"], dependencies=AUTH)
+CamName = Annotated[str, Path(pattern=NAME_PATTERN, description="Camera name.")]
+Svc = Annotated[Services, Depends(services)]
+
+Num = Annotated[float, Field(allow_inf_nan=False)]
+_EXAMPLE = {
+    "workspace": "left",
+    "width": 1280,
+    "height": 960,
+    "K": [[831.4, 0, 639.5], [0, 831.4, 479.5], [0, 0, 1]],
+    "dist": [],
+    "T_workspace_camera": [[0, 1, 0, 0.6], [1, 0, 0, 0.3], [0, 0, -1, 2.2], [0, 0, 0, 1]],
+}
+
+
+class CameraIn(BaseModel):
+    """A calibrated camera. K: 3x3 intrinsics [px] for width x height; dist: OpenCV
+    distortion (0, 4, 5, 8, 12 or 14 numbers); T_workspace_camera: 4x4, maps points from the
+    OpenCV camera frame (x right, y down, z forward) into the workspace frame [m]."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [_EXAMPLE]})
+    name: Name | None = Field(None, description="Required on POST; on PUT, must equal the path.")
+    workspace: Name = Field(description="Workspace whose frame the extrinsics are in.")
+    width: int = Field(gt=0, le=20000, description="Image width [px].")
+    height: int = Field(gt=0, le=20000, description="Image height [px].")
+    # Any inside: the shape is checked by CameraModel, whose message names it ("3x3").
+    K: list[Any] = Field(description="3x3 intrinsics [px] (rows), or 9 numbers row-major.")
+    dist: list[Num] = Field(default_factory=list, description="Distortion coefficients.")
+    T_workspace_camera: list[list[Num]] = Field(description="4x4 camera pose in the workspace.")
+
+
+class CameraOut(BaseModel):
+    name: str
+    workspace: str
+    width: int
+    height: int
+    K: list[list[float]]
+    dist: list[float]
+    T_workspace_camera: list[list[float]]
+    updated_at: float = Field(description="UNIX time [s] of the last change.")
+
+    @classmethod
+    def of(cls, rec: cs.CameraRecord) -> CameraOut:
+        d = rec.camera.to_dict()
+        d.pop("name")
+        return cls(name=rec.name, workspace=rec.workspace, updated_at=rec.updated_at, **d)
+
+
+class CameraList(BaseModel):
+    cameras: list[CameraOut]
+
+
+def camera_model(name: str, body: Any) -> CameraModel:
+    """Validate a camera body into a CameraModel (422 naming the field)."""
+    try:
+        return CameraModel.create(
+            name, body.K, body.dist, body.width, body.height, body.T_workspace_camera
+        )
+    except CaptureError as exc:
+        field = (exc.field or "").removeprefix("camera.") or None
+        raise InvalidInputError(str(exc).removeprefix("camera."), field=field) from None
+
+
+@router.get("", operation_id="list_cameras", responses=errors(422))
+def list_cameras(
+    svc: Svc,
+    workspace: Annotated[
+        str | None, Query(pattern=NAME_PATTERN, description="Only this workspace's cameras.")
+    ] = None,
+) -> CameraList:
+    return CameraList(cameras=[CameraOut.of(r) for r in cs.list_cameras(svc.store, workspace)])
+
+
+@router.post("", status_code=201, operation_id="create_camera", responses=errors(404, 409, 422))
+def create_camera(body: CameraIn, svc: Svc) -> CameraOut:
+    if body.name is None:
+        raise InvalidInputError("name: required", field="name")
+    cam = camera_model(body.name, body)
+    try:
+        cs.get_camera(svc.store, body.name)
+    except LookupError:
+        rec, _ = cs.put_camera(svc.store, body.workspace, cam)
+        return CameraOut.of(rec)
+    raise ConflictError(f"camera '{body.name}' already exists", field="name", code="duplicate")
+
+
+@router.get("/{name}", operation_id="get_camera", responses=errors(404, 422))
+def get_camera(name: CamName, svc: Svc) -> CameraOut:
+    return CameraOut.of(cs.get_camera(svc.store, name))
+
+
+@router.put(
+    "/{name}",
+    operation_id="put_camera",
+    responses={**errors(404, 422), 201: {"model": CameraOut, "description": "Created"}},
+)
+def put_camera(name: CamName, body: CameraIn, svc: Svc, response: Response) -> CameraOut:
+    if body.name is not None and body.name != name:
+        raise InvalidInputError(
+            f"name: '{body.name}' differs from the path's '{name}'", field="name"
+        )
+    rec, created = cs.put_camera(svc.store, body.workspace, camera_model(name, body))
+    response.status_code = 201 if created else 200
+    return CameraOut.of(rec)
+
+
+@router.delete("/{name}", status_code=204, operation_id="delete_camera",
+               responses=errors(404, 422))
+def delete_camera(name: CamName, svc: Svc) -> Response:
+    cs.delete_camera(svc.store, name)
+    return Response(status_code=204)

@@ -1,0 +1,312 @@
+"""`/workspaces/{name}/capture` and `/workspaces/{name}/tags`: AprilTag keypoint capture.
+
+A capture takes one or more uploaded images (or frames from a device / stream URL), the
+camera that took them (a stored camera by name, or its parameters as JSON), and the
+workspace's tag map; it sets the captured keypoints (source `apriltag`) in one transaction,
+which marks the maps fitted from them stale. `dry_run=true` reports what would change and
+stores nothing. Every bad input is a 422 naming the field; the keypoints are then untouched.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, File, Form, Path, Query, Response, UploadFile
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from server import camera_store as cs
+from server.errors import InvalidInputError, NotFoundError
+from server.routes.deps import AUTH, errors, services
+from server.services import Services
+from server.validation import NAME_PATTERN
+from sim.capture import (
+    CameraModel,
+    CaptureConfig,
+    CaptureError,
+    Frame,
+    TagMap,
+    capture_keypoints,
+    decode_image,
+    read_frames,
+)
+
+router = APIRouter(prefix="/workspaces", tags=["capture"], dependencies=AUTH)
+WsName = Annotated[str, Path(pattern=NAME_PATTERN, description="Workspace name.")]
+Svc = Annotated[Services, Depends(services)]
+Num = Annotated[float, Field(allow_inf_nan=False)]
+MAX_FRAMES = 32
+
+
+# tag maps --------------------------------------------------------------------------------
+class TagMapIn(BaseModel):
+    """Which AprilTag (36h11 id) marks which keypoint; several tags may mark one keypoint."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "tag_size_m": 0.0356,
+                    "offset_m": [0.0, 0.0, -0.02],
+                    "tags": {"0": "red", "1": "blue", "2": "green", "3": "yellow"},
+                }
+            ]
+        },
+    )
+    tags: dict[str, str] = Field(description="Tag id (as a string) -> keypoint name.")
+    tag_size_m: Num = Field(description="Side of the tag's black square [m].")
+    offset_m: list[Num] = Field(
+        default_factory=lambda: [0.0, 0.0, 0.0],
+        description="Keypoint in each tag's frame (x right, y up, z out of the tag) [m].",
+    )
+
+
+class TagMapOut(BaseModel):
+    workspace: str
+    tags: dict[str, str]
+    tag_size_m: float
+    offset_m: list[float]
+
+    @classmethod
+    def of(cls, workspace: str, tm: TagMap) -> TagMapOut:
+        return cls(
+            workspace=workspace,
+            tags={str(k): v for k, v in tm.keypoints.items()},
+            tag_size_m=tm.tag_size_m,
+            offset_m=tm.offset_m.tolist(),
+        )
+
+
+def _tag_map(tags: Any, size: Any, offset: Any) -> TagMap:
+    try:
+        tm = TagMap.create(tags, size, offset)
+    except CaptureError as exc:
+        raise InvalidInputError(
+            str(exc).replace("tag_map.keypoints", "tags").removeprefix("tag_map."),
+            field=(exc.field or "").replace("tag_map.keypoints", "tags").removeprefix("tag_map."),
+        ) from None
+    from server.validation import check_name
+
+    for tag_id, name in tm.keypoints.items():
+        check_name(name, f"tags.{tag_id}")
+    return tm
+
+
+@router.get("/{name}/tags", operation_id="get_tag_map", responses=errors(404, 422))
+def get_tag_map(name: WsName, svc: Svc) -> TagMapOut:
+    tm = cs.get_tag_map(svc.store, name)
+    if tm is None:
+        raise NotFoundError(f"workspace '{name}' has no tag map", field="name")
+    return TagMapOut.of(name, tm)
+
+
+@router.put("/{name}/tags", operation_id="put_tag_map", responses=errors(404, 422))
+def put_tag_map(name: WsName, body: TagMapIn, svc: Svc) -> TagMapOut:
+    tm = _tag_map(body.tags, body.tag_size_m, body.offset_m)
+    return TagMapOut.of(name, cs.put_tag_map(svc.store, name, tm))
+
+
+@router.delete("/{name}/tags", status_code=204, operation_id="delete_tag_map",
+               responses=errors(404, 422))
+def delete_tag_map(name: WsName, svc: Svc) -> Response:
+    cs.delete_tag_map(svc.store, name)
+    return Response(status_code=204)
+
+
+# capture ---------------------------------------------------------------------------------
+class KeypointChangeOut(BaseModel):
+    name: str
+    position: list[float] = Field(description="Captured position [m], workspace frame.")
+    previous: list[float] | None = Field(description="Stored position before, None if new.")
+    previous_source: str | None
+    change_m: float | None = Field(description="Distance moved [m], None if new.")
+
+
+class CaptureOut(BaseModel):
+    """What a capture found and what it changed (or, with dry_run, would change)."""
+
+    workspace: str
+    dry_run: bool
+    applied: bool = Field(description="True when the keypoints were stored.")
+    revision: int = Field(description="Workspace revision after the capture (or would be).")
+    stale_maps: list[int] = Field(description="Maps of this workspace stale after it.")
+    changes: list[KeypointChangeOut]
+    missing: list[str] = Field(description="Expected keypoints not captured.")
+    unknown_ids: list[int] = Field(description="Detected tag ids not in the tag map.")
+    n_frames: int
+    keypoints: list[dict[str, Any]] = Field(description="Per keypoint: detections, used, "
+                                            "rejections by reason, spread_m, sigma_m.")
+    tags: list[dict[str, Any]] = Field(description="Per tag: detections, used, rejections, "
+                                       "wxyz, reprojection_error_px.")
+
+
+def _json_form(raw: str, field: str) -> Any:
+    try:
+        return json.loads(raw)
+    except json.JSONDecodeError as exc:
+        raise InvalidInputError(f"{field}: not valid JSON ({exc.msg})", field=field) from None
+
+
+def _inline_camera(raw: str, width: int, height: int) -> CameraModel:
+    d = _json_form(raw, "camera_params")
+    if not isinstance(d, dict):
+        raise InvalidInputError("camera_params: must be a JSON object", field="camera_params")
+    extra = sorted(set(d) - {"K", "dist", "width", "height", "T_workspace_camera"})
+    if extra:
+        raise InvalidInputError(f"camera_params.{extra[0]}: unknown field",
+                                field=f"camera_params.{extra[0]}")
+    if "K" not in d:
+        raise InvalidInputError("camera_params.K: required (3x3 intrinsics [px])",
+                                field="camera_params.K")
+    if "T_workspace_camera" not in d:
+        raise InvalidInputError(
+            "camera_params.T_workspace_camera: required (4x4 camera pose in the workspace)",
+            field="camera_params.T_workspace_camera",
+        )
+    try:
+        return CameraModel.create(
+            "upload", d["K"], d.get("dist", []), d.get("width", width), d.get("height", height),
+            d["T_workspace_camera"],
+        )
+    except CaptureError as exc:
+        raise InvalidInputError(
+            str(exc).replace("camera.", "camera_params.", 1),
+            field=(exc.field or "camera").replace("camera", "camera_params", 1),
+        ) from None
+
+
+def _images(image: list[UploadFile] | None, stream: str | None, n_frames: int) -> list[Any]:
+    if image and stream:
+        raise InvalidInputError("image: give either image files or a stream, not both",
+                                field="image")
+    try:
+        if stream:
+            src: int | str = int(stream) if stream.strip().isdigit() else stream.strip()
+            return read_frames(src, n_frames=n_frames, timeout_s=10.0)
+        if not image:
+            raise InvalidInputError("image: required (one or more image files, or a stream)",
+                                    field="image")
+        if len(image) > MAX_FRAMES:
+            raise InvalidInputError(f"image: at most {MAX_FRAMES} frames per capture",
+                                    field="image")
+        out = []
+        for i, f in enumerate(image):
+            out.append(decode_image(f.file.read(), "image" if i == 0 else f"image[{i}]"))
+        return out
+    except CaptureError as exc:
+        raise InvalidInputError(str(exc), field=exc.field) from None
+
+
+@router.post(
+    "/{name}/capture",
+    operation_id="capture_keypoints",
+    responses=errors(404, 422),
+    openapi_extra={"description": __doc__},
+)
+def capture(
+    name: WsName,
+    svc: Svc,
+    image: Annotated[
+        list[UploadFile] | None,
+        File(description="One or more images (PNG, JPEG, ...): frames fused into one capture."),
+    ] = None,
+    camera: Annotated[
+        list[str] | None,
+        Form(description="Stored camera name: one for every image, or one per image in order "
+                         "(frames from several cameras are fused into one capture)."),
+    ] = None,
+    camera_params: Annotated[
+        str | None,
+        Form(description='JSON {"K": 3x3, "dist": [...], "T_workspace_camera": 4x4, '
+                         '"width", "height"} (width/height default to the image size).'),
+    ] = None,
+    tag_map: Annotated[
+        str | None, Form(description="JSON tag map for this capture only (as PUT .../tags).")
+    ] = None,
+    stream: Annotated[
+        str | None, Form(description="Camera device index or stream URL instead of images.")
+    ] = None,
+    n_frames: Annotated[int, Form(ge=1, le=MAX_FRAMES, description="Frames from a stream.")] = 5,
+    dry_run: Annotated[bool, Query(description="Report what would change; store nothing.")] = False,
+) -> CaptureOut:
+    svc.workspaces.get(name)  # 404 before any work
+    if bool(camera) == (camera_params is not None):
+        raise InvalidInputError(
+            "camera: give exactly one of camera (a stored camera's name) or camera_params",
+            field="camera",
+        )
+    if tag_map is not None:
+        d = _json_form(tag_map, "tag_map")
+        try:
+            body = TagMapIn.model_validate(d)
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            loc = ".".join(str(p) for p in first["loc"])
+            raise InvalidInputError(f"tag_map.{loc}: {first['msg']}",
+                                    field=f"tag_map.{loc}") from None
+        tm = _tag_map(body.tags, body.tag_size_m, body.offset_m)
+    else:
+        tm = cs.get_tag_map(svc.store, name)
+        if tm is None:
+            raise InvalidInputError(
+                f"tag_map: workspace '{name}' has no tag map (PUT /api/v1/workspaces/{name}/tags"
+                " first, or pass tag_map)",
+                field="tag_map",
+            )
+    cams: list[CameraModel] = []
+    for cam_name in camera or ():
+        rec = cs.get_camera(svc.store, cam_name)
+        if rec.workspace != name:
+            raise InvalidInputError(
+                f"camera: '{cam_name}' is registered for workspace '{rec.workspace}', whose"
+                f" frame its extrinsics are in, not '{name}'",
+                field="camera",
+            )
+        cams.append(rec.camera)
+    images = _images(image, stream, n_frames)
+    if camera_params is not None:
+        h, w = images[0].shape[:2]
+        cams = [_inline_camera(camera_params, w, h)]
+    if len(cams) == 1:
+        cams = cams * len(images)
+    elif len(cams) != len(images):
+        raise InvalidInputError(
+            f"camera: {len(cams)} cameras for {len(images)} images (give one, or one per image)",
+            field="camera",
+        )
+    try:
+        frames = [Frame(img, c) for img, c in zip(images, cams, strict=True)]
+        result = capture_keypoints(frames, tm, CaptureConfig())
+    except CaptureError as exc:
+        raise InvalidInputError(str(exc), field=exc.field) from None
+    if not result.keypoints:
+        why = "; ".join(
+            f"{r.keypoint}: "
+            + (", ".join(f"{k} x{v}" for k, v in r.rejections.items()) or "not seen")
+            for r in result.reports
+        )
+        raise InvalidInputError(f"image: no usable tag ({why})", field="image")
+    applied = cs.apply_keypoints(svc.store, name, result.keypoints, dry_run=dry_run)
+    return CaptureOut(
+        workspace=name,
+        dry_run=dry_run,
+        applied=not dry_run,
+        revision=applied.revision,
+        stale_maps=list(applied.stale_maps),
+        changes=[
+            KeypointChangeOut(
+                name=c.name,
+                position=list(c.position),
+                previous=None if c.previous is None else list(c.previous),
+                previous_source=c.previous_source,
+                change_m=c.change_m,
+            )
+            for c in applied.changes
+        ],
+        missing=list(result.missing),
+        unknown_ids=list(result.unknown_ids),
+        n_frames=result.n_frames,
+        keypoints=[r.to_dict() for r in result.reports],
+        tags=[t.to_dict() for t in result.tags],
+    )

@@ -1,0 +1,312 @@
+"""Request and response bodies of the REST API (field names are a contract; see docs/api.md).
+
+Shapes are checked here (lengths, finiteness); meaning (unit quaternions, names, the box) in
+the services, which the UI calls too.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from server.records import Keypoint, MapRecord, Pose, RobotState, TeleopState, Workspace
+from server.validation import MAX_ABS_POSITION_M, NAME_PATTERN
+
+Coord = Annotated[float, Field(allow_inf_nan=False, ge=-MAX_ABS_POSITION_M, le=MAX_ABS_POSITION_M)]
+Component = Annotated[float, Field(allow_inf_nan=False, ge=-1.5, le=1.5)]
+Finite = Annotated[float, Field(allow_inf_nan=False, ge=-1e6, le=1e6)]
+Position = Annotated[list[Coord], Field(min_length=3, max_length=3, examples=[[0.5, 0.2, 1.2]])]
+Wxyz = Annotated[list[Component], Field(min_length=4, max_length=4, examples=[[1.0, 0, 0, 0]])]
+Vector3 = Annotated[list[Finite], Field(min_length=3, max_length=3, examples=[[0.1, 0, 0]])]
+Name = Annotated[str, Field(pattern=NAME_PATTERN, examples=["left"])]
+
+_STRICT = ConfigDict(extra="forbid")
+
+
+class ErrorDetail(BaseModel):
+    code: str = Field(examples=["not_found"])
+    message: str = Field(examples=["workspace 'left' does not exist"])
+    field: str | None = Field(None, examples=["name"])
+
+
+class ErrorBody(BaseModel):
+    error: ErrorDetail
+
+
+# workspaces ---------------------------------------------------------------------------------
+class KeypointIn(BaseModel):
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"position": [0.5, 0.2, 1.2], "source": "manual"}]},
+    )
+    position: Position = Field(description="Position [m] in the workspace frame.")
+    wxyz: Wxyz | None = Field(None, description="Orientation, unit quaternion (w, x, y, z).")
+    source: Literal["manual", "apriltag"] = "manual"
+
+
+class NamedKeypointIn(KeypointIn):
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [{"name": "red", "position": [0.5, 0.2, 1.2], "source": "manual"}]
+        },
+    )
+    name: Name = Field(description="Keypoints correspond across workspaces by this name.")
+
+
+class KeypointOut(BaseModel):
+    name: str
+    position: list[float]
+    wxyz: list[float] | None
+    source: Literal["manual", "apriltag"]
+    updated_at: float = Field(description="UNIX time [s] of the last change.")
+
+    @classmethod
+    def of(cls, k: Keypoint) -> KeypointOut:
+        return cls(
+            name=k.name,
+            position=list(k.position),
+            wxyz=None if k.wxyz is None else list(k.wxyz),
+            source=k.source,
+            updated_at=k.updated_at,
+        )
+
+
+class WorkspaceIn(BaseModel):
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "name": "left",
+                    "robot": "left_arm",
+                    "frame": "world",
+                    "keypoints": [
+                        {"name": "red", "position": [0.79, 0.48, 1.02], "source": "manual"},
+                        {"name": "blue", "position": [0.55, 0.16, 1.22], "wxyz": None},
+                    ],
+                }
+            ]
+        },
+    )
+    name: Name
+    robot: Name = Field(description="The robot this workspace belongs to.")
+    frame: Name = Field("world", description="Frame the keypoint positions are given in.")
+    keypoints: list[NamedKeypointIn] = Field(default_factory=list, max_length=1000)
+
+
+class WorkspaceOut(BaseModel):
+    name: str
+    robot: str
+    frame: str
+    keypoints: list[KeypointOut]
+    revision: int = Field(description="Grows with every keypoint change.")
+    created_at: float
+    updated_at: float
+
+    @classmethod
+    def of(cls, ws: Workspace) -> WorkspaceOut:
+        return cls(
+            name=ws.name,
+            robot=ws.robot,
+            frame=ws.frame,
+            keypoints=[KeypointOut.of(k) for k in ws.keypoints],
+            revision=ws.revision,
+            created_at=ws.created_at,
+            updated_at=ws.updated_at,
+        )
+
+
+class WorkspaceList(BaseModel):
+    workspaces: list[WorkspaceOut]
+
+
+# maps ---------------------------------------------------------------------------------------
+class MapIn(BaseModel):
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {"primary": "left", "follower": "right", "method": "tadiff", "options": {}}
+            ]
+        },
+    )
+    primary: Name = Field(description="Workspace of the primary robot (the map's source).")
+    follower: Name = Field(description="Workspace of the follower robot (the map's target).")
+    method: str | None = Field(
+        None, max_length=32, description="Fitting method; the server's default_method if null."
+    )
+    options: dict[str, Any] = Field(default_factory=dict, description="Method options.")
+
+
+class MapOut(BaseModel):
+    id: int
+    primary: str
+    follower: str
+    method: str
+    options: dict[str, Any]
+    keypoints: list[str] = Field(description="Shared keypoint names the map was fitted from.")
+    orientation: bool = Field(description="Whether orientations were fitted too.")
+    report: dict[str, Any] = Field(description="Fit report: errors [m], iterations, ...")
+    quality: dict[str, Any] = Field(description="max_gradient, min_det, folds, ... over the box.")
+    stale: bool = Field(description="Keypoints changed since the fit: refit to clear.")
+    created_at: float
+    updated_at: float
+
+    @classmethod
+    def of(cls, r: MapRecord) -> MapOut:
+        return cls(
+            id=r.id,
+            primary=r.primary,
+            follower=r.follower,
+            method=r.method,
+            options=dict(r.options),
+            keypoints=list(r.keypoints),
+            orientation=r.orientation,
+            report=dict(r.report),
+            quality=dict(r.quality),
+            stale=r.stale,
+            created_at=r.created_at,
+            updated_at=r.updated_at,
+        )
+
+
+class MapList(BaseModel):
+    maps: list[MapOut]
+
+
+class PoseIn(BaseModel):
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"position": [0.6, 0.3, 1.1], "wxyz": [1, 0, 0, 0]}]},
+    )
+    position: Position
+    wxyz: Wxyz | None = None
+    velocity: Vector3 | None = Field(None, description="Primary linear velocity [m/s].")
+
+
+class EvaluateOne(PoseIn):
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"position": [0.6, 0.3, 1.1], "wxyz": [1, 0, 0, 0]}]},
+    )
+    jacobian: bool = Field(False, description="Also return the 3x3 position Jacobian.")
+
+
+class EvaluateBatch(BaseModel):
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"poses": [{"position": [0.6, 0.3, 1.1]}]}]},
+    )
+    poses: list[PoseIn] = Field(min_length=1, max_length=10_000)
+    jacobian: bool = False
+
+
+class PoseOut(BaseModel):
+    position: list[float]
+    wxyz: list[float] | None = None
+    velocity: list[float] | None = None
+    jacobian: list[list[float]] | None = None
+
+
+class PoseBatchOut(BaseModel):
+    poses: list[PoseOut]
+
+
+# teleop -------------------------------------------------------------------------------------
+class TargetIn(BaseModel):
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"position": [0.6, 0.3, 1.1], "wxyz": [1, 0, 0, 0]}]},
+    )
+    position: Position
+    wxyz: Wxyz | None = None
+
+
+class AssignIn(BaseModel):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"map_id": 1}]})
+    map_id: int | None = Field(description="Map that drives this follower; null for none.")
+    force: bool = Field(False, description="Accept a map steeper than control.max_gradient.")
+
+
+class PoseValue(BaseModel):
+    position: list[float]
+    wxyz: list[float] | None
+
+    @classmethod
+    def of(cls, p: Pose | None) -> PoseValue | None:
+        if p is None:
+            return None
+        return cls(position=list(p.position), wxyz=None if p.wxyz is None else list(p.wxyz))
+
+
+class LoopOut(BaseModel):
+    rate_hz: float
+    tick_p99_ms: float
+    deadline_misses: int
+
+
+class RobotOut(BaseModel):
+    role: Literal["primary", "follower"]
+    map_id: int | None
+    target: PoseValue | None
+    actual: PoseValue | None
+    joint_positions: list[float] | None
+    speed_mps: float | None
+    limited: bool
+    fault: str | None = None
+
+    @classmethod
+    def of(cls, r: RobotState) -> RobotOut:
+        return cls(
+            role=r.role,  # type: ignore[arg-type]
+            map_id=r.map_id,
+            target=PoseValue.of(r.target),
+            actual=PoseValue.of(r.actual),
+            joint_positions=None if r.joint_positions is None else list(r.joint_positions),
+            speed_mps=r.speed_mps,
+            limited=r.limited,
+            fault=r.fault,
+        )
+
+
+class TeleopStateOut(BaseModel):
+    engaged: bool
+    estop: bool
+    fault: str | None = Field(description="Null, or why the loop stopped.")
+    loop: LoopOut | None = Field(description="Null when no control loop runs (--no-loop).")
+    robots: dict[str, RobotOut]
+    primary_target: PoseValue | None = None
+    stamp_s: float
+    seq: int
+
+    @classmethod
+    def of(cls, s: TeleopState) -> TeleopStateOut:
+        return cls(
+            engaged=s.engaged,
+            estop=s.estop,
+            fault=s.fault,
+            loop=None if s.loop is None else LoopOut(**vars(s.loop)),
+            robots={k: RobotOut.of(v) for k, v in s.robots.items()},
+            primary_target=PoseValue.of(s.primary_target),
+            stamp_s=s.stamp_s,
+            seq=s.seq,
+        )
+
+
+def state_json(s: TeleopState) -> dict[str, Any]:
+    """The teleop state as JSON-ready dict (also what the stream sends)."""
+    return TeleopStateOut.of(s).model_dump(mode="json")
+
+
+# health -------------------------------------------------------------------------------------
+class Health(BaseModel):
+    status: Literal["ok"]
+
+
+class Ready(BaseModel):
+    ready: bool
+    store: bool
+    loop: bool | None = Field(description="Loop running; null when no loop is configured.")
+    schema_version: int | None = None

@@ -1,0 +1,313 @@
+"""The control loop in the twin, stepped faster than real time with run_ticks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import mapping
+from sim import (
+    AdmissionError,
+    CellConfig,
+    ControlLoop,
+    LoopConfig,
+    MujocoBackend,
+    SimError,
+    TargetError,
+    build_model,
+)
+from sim.config import DOWN_WXYZ, EXP1_LEFT, EXP1_RIGHT, HOME_TCP_M, arm_at
+from sim.ik import IkSolver
+
+from .maps import AffineTestMap, scaled_about, shift
+
+DOWN = np.array(DOWN_WXYZ)
+HOME = np.array(HOME_TCP_M)
+
+
+def ticks(seconds: float, rate_hz: float = 500.0) -> int:
+    return round(seconds * rate_hz)
+
+
+def hold(loop: ControlLoop, p: np.ndarray, seconds: float, q: np.ndarray = DOWN):
+    """Stream the same primary target every tick for `seconds`; returns the snapshots."""
+    snaps = []
+    for _ in range(ticks(seconds, loop.config.rate_hz)):
+        loop.set_primary_target(p, q)
+        snaps.append(loop.run_ticks(1))
+    return snaps
+
+
+def engaged_at_home(make_loop, **config):
+    loop, backend = make_loop(**config)
+    loop.set_primary_target(HOME, DOWN)
+    loop.engage()
+    hold(loop, HOME, 0.1)
+    return loop, backend
+
+
+def test_ik_converges_from_home_to_every_keypoint(cell, paper_ik_model):
+    ik = IkSolver(
+        cell, kp=2.0, dt_s=0.002, damping=0.05, orientation_cost=0.5,
+        max_joint_speed_rps=3.0, model=paper_ik_model,
+    )
+    for arm, table in ((cell.arms[0], EXP1_LEFT), (cell.arms[1], EXP1_RIGHT)):
+        for p_ws in table.values():
+            q = {a.name: np.array(a.home_q) for a in cell.arms}
+            goal = np.array(p_ws) + arm.T_world_workspace[:3, 3]
+            for _ in range(600):  # 600 steps of 20 ms with the kp = 2 law: e^-24
+                ik.set_joint_positions(q)
+                result = ik.solve({arm.name: (goal, DOWN)})
+                q[arm.name] = q[arm.name] + 0.02 * result.velocities[arm.name]
+            ik.set_joint_positions(q)
+            p, wxyz = ik.tcp_pose(arm.name)
+            assert np.linalg.norm(p - goal) < 1e-4, (arm.name, p_ws)
+            assert abs(float(np.dot(wxyz, DOWN))) > 1 - 1e-6
+
+
+def test_follower_settles_on_the_mapped_target(make_loop, cell):
+    loop, backend = engaged_at_home(make_loop)
+    m = mapping.fit("rdiff", cell.primary.keypoint_array(), cell.followers[0].keypoint_array())
+    loop.set_follower_map("right_arm", m, map_id="m1")
+    p = np.array(EXP1_LEFT["yellow"])
+    snaps = hold(loop, p, 4.0)
+    s = snaps[-1]
+    want = m.position(p)
+    follower = s.robots["right_arm"]
+    assert follower.map_id == "m1"
+    np.testing.assert_allclose(follower.target_position, want, atol=1e-9)
+    assert np.linalg.norm(follower.actual_position - want) < 1e-3
+    assert np.linalg.norm(s.robots["left_arm"].actual_position - p) < 1e-3
+    # The map brings the follower to its own yellow keypoint (up to the map's fit error).
+    assert np.linalg.norm(follower.actual_position - cell.followers[0].keypoints["yellow"]) < (
+        m.report.error_max_m + 2e-3
+    )
+    assert s.fault is None and s.engaged
+    assert backend.warnings() == {}
+
+
+def test_speed_limit_scales_every_arm_and_says_so(make_loop):
+    loop, _ = engaged_at_home(make_loop, max_speed_mps=0.25)
+    loop.set_follower_map("right_arm", scaled_about(HOME, 3.0), map_id="steep", force=True)
+    hold(loop, HOME, 1.2)  # finish the map blend (the map is the identity at HOME)
+    # The primary moves at ~0.15 m/s: the 3x map asks ~0.45 m/s of the follower.
+    snaps = []
+    for k in range(ticks(1.0)):
+        p = HOME + np.array([0.0, 0.15 * (k + 1) / 500, 0.0])
+        loop.set_primary_target(p, DOWN)
+        snaps.append(loop.run_ticks(1))
+    follower_speed = max(s.robots["right_arm"].speed_mps for s in snaps)
+    commanded = max(s.robots["right_arm"].commanded_mps for s in snaps)
+    assert commanded <= 0.25 + 1e-6
+    assert follower_speed <= 0.25 * 1.05
+    limited = [s for s in snaps if s.speed_scale < 1]
+    assert len(limited) > len(snaps) // 2
+    assert all(s.robots["left_arm"].limited and s.robots["right_arm"].limited for s in limited)
+    assert "right_arm tcp speed" in limited[-1].limited_by
+    # The command stays continuous while the scale bites (no step in speed).
+    cmd = np.array([s.robots["right_arm"].commanded_mps for s in snaps])
+    assert np.max(np.abs(np.diff(cmd))) < 0.05
+
+
+def test_watchdog_stops_every_arm_and_says_why(make_loop):
+    loop, _ = engaged_at_home(make_loop, watchdog_timeout_s=0.2, stop_decel_s=0.2)
+    for k in range(ticks(0.5)):  # moving, so the arms have speed to lose
+        loop.set_primary_target(HOME + np.array([0.0, 0.1 * (k + 1) / 250, 0.0]), DOWN)
+        loop.run_ticks(1)
+    moving = loop.snapshot()
+    assert moving.robots["right_arm"].speed_mps > 0.05
+    snaps = [loop.run_ticks(1) for _ in range(ticks(0.6))]  # no targets from here on
+    tripped = next(i for i, s in enumerate(snaps) if s.fault is not None)
+    assert 0.19 <= tripped / 500 <= 0.22
+    assert "watchdog" in snaps[tripped].fault
+    assert snaps[-1].robots["left_arm"].speed_mps < 1e-3
+    assert snaps[-1].robots["right_arm"].speed_mps < 1e-3
+    # Deceleration, not a jump to zero: speed falls over several ticks.
+    speeds = [s.robots["right_arm"].speed_mps for s in snaps[tripped : tripped + 60]]
+    assert speeds[10] > 0.2 * speeds[0]
+    # Targets again: the fault clears and the arms resume without a jump.
+    p = loop.snapshot().robots["left_arm"].actual_position
+    snaps = hold(loop, p, 0.2)
+    assert snaps[-1].fault is None
+    assert max(s.robots["right_arm"].speed_mps for s in snaps) < 0.05
+
+
+def test_estop_latches_until_reset(make_loop):
+    loop, backend = engaged_at_home(make_loop)
+    far = np.array(EXP1_LEFT["red"])
+    hold(loop, far, 0.3)
+    assert loop.snapshot().robots["left_arm"].speed_mps > 0.05
+    loop.estop()
+    snaps = hold(loop, far, 0.3)  # targets keep coming: nothing moves
+    assert all(s.estop and s.fault == "e-stop" and not s.engaged for s in snaps)
+    assert snaps[10].robots["left_arm"].speed_mps < 5e-3  # zero at once (the servo: ~10 ms)
+    assert snaps[-1].robots["left_arm"].speed_mps < 1e-4
+    with pytest.raises(SimError, match="e-stop"):
+        loop.engage()
+    loop.reset()
+    s = loop.run_ticks(1)
+    assert not s.estop and s.fault is None and not s.engaged
+    loop.engage()
+    hold(loop, far, 0.2)
+    assert loop.snapshot().engaged
+    assert backend.warnings() == {}
+
+
+def test_engage_makes_no_jump(make_loop, cell):
+    loop, _ = make_loop(max_speed_mps=0.25, engage_blend_s=1.0)
+    m = mapping.fit("rdiff", cell.primary.keypoint_array(), cell.followers[0].keypoint_array())
+    loop.set_follower_map("right_arm", m)
+    # Disengaged: the operator moves the target far away; nothing moves.
+    far = np.array(EXP1_LEFT["red"])
+    snaps = hold(loop, far, 0.5)
+    assert all(s.robots["right_arm"].speed_mps < 1e-4 for s in snaps)
+    loop.engage()
+    snaps = hold(loop, far, 0.3)
+    first = [s.robots["right_arm"] for s in snaps[:25]]
+    assert max(r.speed_mps for r in first) < 0.05  # the first 50 ms: barely moving
+    np.testing.assert_allclose(first[0].target_position, first[0].actual_position, atol=2e-3)
+    assert max(s.robots["right_arm"].speed_mps for s in snaps) <= 0.25 * 1.05
+    snaps = hold(loop, far, 3.5)
+    assert np.linalg.norm(snaps[-1].robots["right_arm"].actual_position - m.position(far)) < 2e-3
+
+
+def test_map_switch_blends(make_loop):
+    loop, _ = engaged_at_home(make_loop, blend_s=1.0, max_speed_mps=1.0)
+    hold(loop, HOME, 0.5)
+    loop.set_follower_map("right_arm", shift(dy=0.1), map_id="b")
+    snaps = hold(loop, HOME, 2.5)
+    targets = np.array([s.robots["right_arm"].target_position for s in snaps])
+    steps = np.linalg.norm(np.diff(targets, axis=0), axis=1)
+    # 0.1 m over 1 s with a minimum-jerk profile: peak 0.1 * 1.875 / 500 per tick.
+    assert steps.max() < 0.1 * 1.9 / 500
+    np.testing.assert_allclose(targets[ticks(0.5)], HOME + [0, 0.05, 0], atol=1e-3)
+    np.testing.assert_allclose(targets[-1], HOME + [0, 0.1, 0], atol=1e-9)
+    blends = [s.robots["right_arm"].map_blend for s in snaps]
+    assert blends[0] < 0.01 and blends[-1] == 1.0
+    assert np.linalg.norm(snaps[-1].robots["right_arm"].actual_position - targets[-1]) < 2e-3
+    assert snaps[-1].robots["right_arm"].map_id == "b"
+
+
+@pytest.mark.parametrize(
+    "position, wxyz, message",
+    [
+        ((np.nan, 0.3, 1.1), DOWN, "finite"),
+        ((0.6, 0.3, 1.1), (np.nan, 1, 0, 0), "finite"),
+        ((0.6, 0.3, 1.1), (0, 2, 0, 0), "unit quaternion"),
+        ((0.6, 0.3), DOWN, "shape"),
+        ((0.6, 0.3, 2.0), DOWN, "outside the workspace box"),
+        ((0.1, 0.3, 1.1), DOWN, "outside the workspace box"),
+        ((1.0, -0.2, 0.86), DOWN, "out of reach"),
+    ],
+)
+def test_bad_targets_are_refused(make_loop, position, wxyz, message):
+    loop, _ = engaged_at_home(make_loop, engage_blend_s=0.0)
+    with pytest.raises(TargetError, match=message):
+        loop.set_primary_target(position, wxyz)
+    s = loop.run_ticks(5)
+    # The previous target stays, nothing reached the IK.
+    np.testing.assert_allclose(s.robots["left_arm"].target_position, HOME, atol=1e-12)
+    assert np.all(np.isfinite(s.robots["right_arm"].target_position))
+    assert s.engaged and s.fault is None
+
+
+def test_mapped_target_outside_the_box_is_clamped_visibly(make_loop):
+    loop, _ = engaged_at_home(make_loop)
+    loop.set_follower_map("right_arm", shift(dz=0.5), force=True)
+    s = hold(loop, HOME, 1.5)[-1]
+    r = s.robots["right_arm"]
+    assert r.target_position[2] == pytest.approx(1.45)
+    assert "clamped" in r.fault
+
+
+def test_map_admission(make_loop):
+    loop, _ = make_loop(max_gradient=50.0)
+    mirror = AffineTestMap(np.diag([1.0, -1.0, 1.0]), np.array([0.0, 0.6, 0.0]))
+    with pytest.raises(AdmissionError, match="folds"):
+        loop.set_follower_map("right_arm", mirror)
+    with pytest.raises(AdmissionError, match="max gradient"):
+        loop.set_follower_map("right_arm", scaled_about(HOME, 60.0))
+    loop.set_follower_map("right_arm", scaled_about(HOME, 60.0), map_id="forced", force=True)
+    assert loop.run_ticks(1).robots["right_arm"].map_id == "forced"
+    with pytest.raises(SimError, match="primary"):
+        loop.set_follower_map("left_arm", shift())
+    with pytest.raises(SimError, match="unknown robot"):
+        loop.set_follower_map("no_arm", shift())
+
+
+def test_feedforward_removes_the_lag(make_loop):
+    errors = {}
+    for ff in (True, False):
+        loop, _ = engaged_at_home(make_loop, feedforward=ff, max_speed_mps=1.0)
+        loop.set_follower_map("right_arm", shift(dx=0.05))
+        hold(loop, HOME, 1.5)
+        errs = []
+        for k in range(ticks(1.0)):
+            p = HOME + np.array([0.0, 0.1 * (k + 1) / 500, 0.0])  # 0.1 m/s
+            loop.set_primary_target(p, DOWN)
+            s = loop.run_ticks(1)
+            if k > 250:
+                errs.append(s.robots["right_arm"].tracking_error_m)
+        errors[ff] = float(np.mean(errs))
+    assert errors[False] > 0.03  # v / kp = 5 cm of lag with the P law alone
+    assert errors[True] < 0.2 * errors[False]
+
+
+def test_three_followers():
+    arms = (
+        arm_at("lead", "primary", (0.0, 0.0, 0.0)),
+        arm_at("f1", "follower", (0.0, 0.6, 0.0)),
+        arm_at("f2", "follower", (0.0, 1.2, 0.0)),
+        arm_at("f3", "follower", (0.0, 1.8, 0.0)),
+    )
+    cell = CellConfig(arms)
+    backend = MujocoBackend(cell, build_model(cell))
+    loop = ControlLoop(cell, backend, LoopConfig())
+    try:
+        loop.set_follower_map("f1", shift(dx=0.05))
+        loop.set_follower_map("f2", shift(dy=-0.05))
+        loop.set_follower_map("f3", None)
+        loop.set_primary_target(HOME, DOWN)
+        loop.engage()
+        p = HOME + np.array([0.05, 0.05, -0.05])
+        s = hold(loop, p, 3.5)[-1]
+        want = {"lead": p, "f1": p + [0.05, 0, 0], "f2": p + [0, -0.05, 0], "f3": p}
+        for name, w in want.items():
+            assert np.linalg.norm(s.robots[name].actual_position - w) < 2e-3, name
+        assert s.fault is None
+    finally:
+        backend.close()
+
+
+def test_gripper_command_goes_through(make_loop):
+    loop, _ = make_loop()
+    loop.set_gripper("right_arm", 1.0)
+    for _ in range(ticks(1.0)):
+        s = loop.run_ticks(1)
+    assert s.robots["right_arm"].gripper > 0.9
+    assert s.robots["left_arm"].gripper < 0.05
+    with pytest.raises(SimError, match="closure"):
+        loop.set_gripper("right_arm", 2.0)
+
+
+def test_thread_runs_at_rate(make_loop):
+    loop, _ = make_loop(rate_hz=500.0)
+    loop.set_primary_target(HOME, DOWN)
+    loop.start()
+    try:
+        import time
+
+        deadline = time.monotonic() + 5.0
+        while loop.snapshot().seq < 400 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        s = loop.snapshot()
+        with pytest.raises(SimError, match="running"):
+            loop.run_ticks(1)
+    finally:
+        loop.stop()
+    assert not loop.running
+    assert s.seq >= 400
+    # Loose bounds: the test machine is shared; the benchmark measures the real numbers.
+    assert 250 < s.rate_hz < 550
+    assert s.tick_p99_ms > 0
+    assert s.running

@@ -1,0 +1,192 @@
+"""The operator UI in Debian's chromium, against the real stack (see conftest.py).
+
+Screenshots land in artifacts/screenshots/ (git-ignored).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tests.web.conftest import screenshot, wait_for
+from tests.web.gizmo import drag_along_axis
+
+pytestmark = pytest.mark.browser
+
+
+def _client(stack, page):
+    return stack.ui.server.get_clients()[page.client_id]
+
+
+def _gizmo_ready(stack, page):
+    """The tab's gizmo, once the browser has reported its camera and the gizmo sits on the
+    operator's target."""
+    client = _client(stack, page)
+    wait_for(lambda: client.camera.image_width > 0, 30, "the tab to report its camera")
+    return wait_for(lambda: stack.ui.gizmo(page.client_id), 10, "the gizmo")
+
+
+def _take_control_and_engage(stack, page):
+    page.get_by_role("button", name="Take control", exact=True).click()
+    wait_for(lambda: stack.ui.control.may_command(page.client_id), 10, "control")
+    engage = page.get_by_role("button", name="Engage", exact=True)
+    wait_for(lambda: engage.is_enabled(), 10, "Engage to be enabled")
+    engage.click()
+    wait_for(lambda: stack.snapshot().engaged, 10, "the loop to engage")
+    # The engage blend (1 s) moves every target from where its arm stood to the live one.
+    wait_for(
+        lambda: stack.snapshot().loop_time_s > 0 and _blend_done(stack), 10, "the engage blend"
+    )
+
+
+def _blend_done(stack) -> bool:
+    snap = stack.snapshot()
+    follower = snap.robots["right_arm"]
+    target = stack.operator_target()
+    if target is None or not np.all(np.isfinite(follower.target_position)):
+        return False
+    mapped = stack.follower_map().position(target)
+    return bool(np.linalg.norm(follower.target_position - mapped) < 1e-3)
+
+
+def _follower_at_mapped_target(stack, tol_m=1e-3):
+    target = stack.operator_target()
+    mapped = stack.follower_map().position(target)
+    actual = np.asarray(stack.snapshot().robots["right_arm"].target_position)
+    return np.linalg.norm(actual - mapped) < tol_m
+
+
+def test_page_loads_and_shows_the_cell(stack, open_tab):
+    page = open_tab()
+    client = _client(stack, page)
+    wait_for(lambda: client.camera.image_width > 0, 30, "the tab to report its camera")
+    for label in ("E-STOP", "Take control", "Engage", "Reset", "Open gripper"):
+        assert page.get_by_role("button", name=label, exact=True).is_visible()
+    page.get_by_text("Loop rate").first.wait_for(state="visible")
+    # The scene: the arms' grey meshes and the keypoints' colours on screen.
+    def cell_drawn() -> bool:
+        shot = np.asarray(_png(page.screenshot()))
+        scene = shot[:, :860, :3].astype(int)  # left of the control panel
+        grey = np.all(np.abs(scene - scene.mean(axis=-1, keepdims=True)) < 6, axis=-1)
+        arm = grey & (scene.mean(axis=-1) > 90) & (scene.mean(axis=-1) < 235)
+        red = (scene[..., 0] > 150) & (scene[..., 1] < 90) & (scene[..., 2] < 90)
+        return arm.sum() > 2000 and red.sum() > 30
+
+    wait_for(cell_drawn, 60, "the cell to be drawn", poll_s=1.0)
+    screenshot(page, "01_cell")
+
+
+def _png(data: bytes):
+    import io
+
+    from matplotlib.image import imread
+
+    return (imread(io.BytesIO(data), format="png") * 255).astype(np.uint8)
+
+
+def test_dragging_the_gizmo_moves_the_follower_target_to_the_mapped_pose(stack, open_tab):
+    page = open_tab()
+    gizmo = _gizmo_ready(stack, page)
+    _take_control_and_engage(stack, page)
+    before = stack.operator_target().copy()
+    direction = drag_along_axis(page, _client(stack, page), gizmo, axis=0, distance_m=0.08)
+    moved = wait_for(
+        lambda: (t := stack.operator_target()) is not None
+        and np.linalg.norm(t - before) > 0.02
+        and t,
+        10,
+        "the primary target to move",
+    )
+    step = np.asarray(moved) - before
+    # The drag moved the target along the dragged axis (the primary workspace is the world).
+    assert np.dot(step, direction) > 0.8 * np.linalg.norm(step)
+    wait_for(lambda: _follower_at_mapped_target(stack), 10, "the follower target")
+    wait_for(lambda: stack.snapshot().robots["right_arm"].tracking_error_m < 0.01, 20, "tracking")
+    screenshot(page, "02_gizmo_drag")
+
+
+def test_switching_the_method_changes_follower_target_and_report(stack, open_tab):
+    page = open_tab()
+    _gizmo_ready(stack, page)
+    _take_control_and_engage(stack, page)
+    # Away from the keypoints, where the methods differ most.
+    page.get_by_role("button", name="+x", exact=True).click()
+    page.get_by_role("button", name="+z", exact=True).click()
+    wait_for(lambda: _follower_at_mapped_target(stack), 10, "the follower target")
+    old_id = stack.services.teleop.assignments()["right_arm"]
+    old_method = stack.services.maps.get(old_id).method
+    new_label, new_method = ("DIFF", "diff") if old_method != "diff" else ("R-DIFF", "rdiff")
+    old_target = stack.snapshot().robots["right_arm"].target_position.copy()
+
+    page.get_by_role("textbox", name="Method").click()
+    page.get_by_role("option", name=new_label, exact=True).click()
+    wait_for(
+        lambda: stack.services.teleop.assignments()["right_arm"] != old_id, 60, "the new map"
+    )
+    new_id = stack.services.teleop.assignments()["right_arm"]
+    assert stack.services.maps.get(new_id).method == new_method
+    # The loop blends to the new map, then the follower target is the new map's image.
+    wait_for(lambda: _follower_at_mapped_target(stack), 15, "the blended switch")
+    new_target = stack.snapshot().robots["right_arm"].target_position
+    assert np.linalg.norm(new_target - old_target) > 1e-3
+    page.get_by_text(f"Method: {new_label}").wait_for(state="visible", timeout=20_000)
+    page.get_by_text("Keypoint error").first.wait_for(state="visible")
+    page.get_by_text("Max gradient").first.wait_for(state="visible")
+    screenshot(page, "03_method_switch")
+
+
+def test_estop_stops_the_twin_from_any_tab(stack, open_tab):
+    driver, watcher = open_tab(), open_tab()
+    _gizmo_ready(stack, driver)
+    _take_control_and_engage(stack, driver)
+    for _ in range(4):
+        driver.get_by_role("button", name="-y", exact=True).click()
+    wait_for(lambda: stack.snapshot().robots["left_arm"].speed_mps > 0.01, 10, "the arm to move")
+    # The watching tab holds no control, yet its e-stop works.
+    assert not stack.ui.control.may_command(watcher.client_id)
+    watcher.get_by_role("button", name="E-STOP", exact=True).click()
+    wait_for(lambda: stack.snapshot().estop, 5, "the e-stop")
+    wait_for(
+        lambda: all(
+            np.max(np.abs(stack.services.runtime.backend.read_state(r).velocities)) < 1e-3
+            for r in ("left_arm", "right_arm")
+        ),
+        5,
+        "the twin to stop",
+    )
+    assert not stack.snapshot().engaged
+    wait_for(lambda: driver.get_by_role("button", name="Engage", exact=True).is_disabled(), 10, "Engage off")
+    screenshot(watcher, "04_estop")
+    driver.get_by_role("button", name="Reset", exact=True).click()
+    wait_for(lambda: not stack.snapshot().estop, 5, "the reset")
+
+
+def test_a_second_tab_cannot_move_the_target_without_taking_control(stack, open_tab):
+    first, second = open_tab(), open_tab()
+    _gizmo_ready(stack, first)
+    gizmo2 = _gizmo_ready(stack, second)
+    first.get_by_role("button", name="Take control", exact=True).click()
+    wait_for(lambda: stack.ui.control.may_command(first.client_id), 10, "control")
+    stack.services.teleop.set_primary_target([0.6, 0.3, 1.15], [0.0, 1.0, 0.0, 0.0])
+    wait_for(lambda: np.allclose(gizmo2.position, (0.6, 0.3, 1.15), atol=1e-6), 10, "gizmo sync")
+    before = stack.operator_target().copy()
+
+    # The watching tab: no driving controls, and its gizmo does not move the target.
+    assert second.get_by_role("button", name="Engage", exact=True).is_disabled()
+    assert not second.get_by_role("button", name="+x", exact=True).is_visible()
+    second.get_by_text("Watching").first.wait_for(state="visible")
+    drag_along_axis(second, _client(stack, second), gizmo2, axis=0, distance_m=0.08)
+    second.wait_for_timeout(1000)
+    np.testing.assert_allclose(stack.operator_target(), before, atol=1e-9)
+    screenshot(second, "05_watcher_refused")
+
+    second.get_by_role("button", name="Take control", exact=True).click()
+    wait_for(lambda: stack.ui.control.may_command(second.client_id), 10, "control to move")
+    first.get_by_text("Watching").first.wait_for(state="visible")
+    wait_for(lambda: not gizmo2.disable_axes, 10, "the gizmo to unlock")
+    second.wait_for_timeout(500)  # the unlock reaches the browser
+    drag_along_axis(second, _client(stack, second), gizmo2, axis=0, distance_m=0.08)
+    wait_for(
+        lambda: np.linalg.norm(stack.operator_target() - before) > 0.02, 10, "the target to move"
+    )
+    screenshot(second, "06_after_take_control")
