@@ -22,7 +22,8 @@ import sys
 from collections.abc import Sequence
 
 EX_CONFIG = 78  # sysexits.h: configuration error
-HEALTH_URL_FILE = "/tmp/replica-healthz-url"
+# Overridable so tests on a host do not share one file; never needed in a container.
+HEALTH_URL_FILE = os.environ.get("REPLICA_HEALTHZ_URL_FILE", "/tmp/replica-healthz-url")
 TOKEN_MIN_CHARS = 16  # the same floor as server.settings.Settings.api_token
 
 

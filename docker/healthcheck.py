@@ -13,7 +13,8 @@ import sys
 import urllib.error
 import urllib.request
 
-HEALTH_URL_FILE = "/tmp/replica-healthz-url"
+# Overridable so tests on a host do not share one file; never needed in a container.
+HEALTH_URL_FILE = os.environ.get("REPLICA_HEALTHZ_URL_FILE", "/tmp/replica-healthz-url")
 TIMEOUT_S = 4.0  # below the HEALTHCHECK --timeout of 5 s, so the reason gets printed
 
 

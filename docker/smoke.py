@@ -5,6 +5,7 @@ Standard library only: it runs on the host's python3, outside the image.
     python3 docker/smoke.py wait     URL SECONDS PID   # /healthz answers 200 (PID must live)
     python3 docker/smoke.py api      URL TOKEN STATE   # 401, workspace upload, TA-DIFF fit
     python3 docker/smoke.py persists URL TOKEN STATE   # what `api` wrote survived a restart
+    python3 docker/smoke.py zenoh    URL TOKEN SECONDS # arms report over Zenoh, no fault
 
 Each prints one `ok:` line per check and exits 1 with `FAIL:` and the response on the first
 failure.
@@ -25,38 +26,45 @@ TIMEOUT_S = 120.0  # a TA-DIFF fit on a loaded 2-core machine can take a while
 
 # Two workspaces of the same four named keypoints [m], the follower's moved a little: a map
 # that neither folds nor is steep. Names, not order, pair them (the follower's are shuffled).
-PRIMARY = {
-    "name": "smoke_primary",
-    "robot": "left_arm",
-    "frame": "world",
-    "keypoints": [
-        {"name": "red", "position": [0.45, 0.10, 0.95], "wxyz": [1, 0, 0, 0], "source": "manual"},
-        {"name": "blue", "position": [0.75, 0.10, 0.95], "wxyz": [1, 0, 0, 0], "source": "manual"},
-        {"name": "green", "position": [0.45, 0.45, 0.95], "wxyz": [1, 0, 0, 0], "source": "manual"},
-        {"name": "yellow", "position": [0.75, 0.45, 1.05], "wxyz": [1, 0, 0, 0], "source": "manual"},
-    ],
-}
 _C, _S = math.cos(0.1), math.sin(0.1)  # half of a 0.2 rad turn about z
-FOLLOWER = {
-    "name": "smoke_follower",
-    "robot": "right_arm",
-    "frame": "world",
-    "keypoints": [
-        {"name": "yellow", "position": [0.72, 0.40, 1.10], "wxyz": [_C, 0, 0, _S], "source": "manual"},
-        {"name": "green", "position": [0.40, 0.50, 0.95], "wxyz": [_C, 0, 0, _S], "source": "manual"},
-        {"name": "blue", "position": [0.78, 0.15, 0.97], "wxyz": [_C, 0, 0, _S], "source": "manual"},
-        {"name": "red", "position": [0.50, 0.05, 0.95], "wxyz": [_C, 0, 0, _S], "source": "manual"},
-    ],
-}
+
+
+def _workspace(name: str, robot: str, positions: dict[str, list[float]], wxyz: list[float]) -> dict:
+    keypoints = [
+        {"name": k, "position": p, "wxyz": wxyz, "source": "manual"} for k, p in positions.items()
+    ]
+    return {"name": name, "robot": robot, "frame": "world", "keypoints": keypoints}
+
+
+PRIMARY = _workspace(
+    "smoke_primary",
+    "left_arm",
+    {
+        "red": [0.45, 0.10, 0.95],
+        "blue": [0.75, 0.10, 0.95],
+        "green": [0.45, 0.45, 0.95],
+        "yellow": [0.75, 0.45, 1.05],
+    },
+    [1.0, 0.0, 0.0, 0.0],
+)
+FOLLOWER = _workspace(
+    "smoke_follower",
+    "right_arm",
+    {
+        "yellow": [0.72, 0.40, 1.10],
+        "green": [0.40, 0.50, 0.95],
+        "blue": [0.78, 0.15, 0.97],
+        "red": [0.50, 0.05, 0.95],
+    },
+    [_C, 0.0, 0.0, _S],
+)
 
 
 class SmokeError(Exception):
     pass
 
 
-def request(
-    method: str, url: str, token: str | None = None, body: Any = None
-) -> tuple[int, Any]:
+def request(method: str, url: str, token: str | None = None, body: Any = None) -> tuple[int, Any]:
     """(status, decoded JSON or text) of one request; never raises on an HTTP status."""
     headers = {"Accept": "application/json"}
     data = None
@@ -155,6 +163,30 @@ def check_persists(base: str, token: str, state_path: str) -> None:
     expect(f"GET /api/v1/maps/{map_id} after restart", status, payload, 200)
 
 
+def check_zenoh(base: str, token: str, timeout_s: float) -> None:
+    """Both arms report joint states through the Zenoh router and the loop runs fault-free."""
+    api = f"{base}/api/v1"
+    deadline = time.monotonic() + timeout_s
+    last: Any = None
+    while time.monotonic() < deadline:
+        status, state = request("GET", f"{api}/teleop/state", token)
+        last = state
+        if status == 200 and state["loop"] is not None:
+            robots = state["robots"]
+            flowing = all(r["joint_positions"] is not None for r in robots.values())
+            faults = [r["fault"] for r in robots.values() if r["fault"]]
+            if state["fault"] is None and flowing and not faults and len(robots) >= 2:
+                print(f"ok: teleop state over Zenoh: {sorted(robots)} report joints, no fault")
+                status, ready = request("GET", f"{base}/readyz")
+                expect("GET /readyz (loop running on the Zenoh backend)", status, ready, 200)
+                return
+            if state["fault"] is not None and flowing and not faults:
+                # A fault latched before the first states arrived; states flow now.
+                request("POST", f"{api}/teleop/reset", token)
+        time.sleep(1.0)
+    raise SmokeError(f"no fault-free state over Zenoh within {timeout_s:.0f} s: {last}")
+
+
 def main(argv: list[str]) -> int:
     try:
         match argv:
@@ -164,6 +196,8 @@ def main(argv: list[str]) -> int:
                 check_api(base, token, state)
             case ["persists", base, token, state]:
                 check_persists(base, token, state)
+            case ["zenoh", base, token, timeout_s]:
+                check_zenoh(base, token, float(timeout_s))
             case _:
                 print(__doc__, file=sys.stderr)
                 return 2

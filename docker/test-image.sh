@@ -14,7 +14,10 @@
 #  5. `replica serve` inside (buildah run shares the host's network) on free loopback
 #     ports: /healthz, the image's own HEALTHCHECK command, 401 without the token, a
 #     workspace upload and a TA-DIFF fit over REST with it;
-#  6. a new container on the same /data (an upgrade) still has the workspaces and the map.
+#  6. a new container on the same /data (an upgrade) still has the workspaces and the map;
+#  7. compose's wiring: a Zenoh router (a router-mode session: zenohd's image cannot run here),
+#     `replica robot-sim` and `replica serve` with REPLICA_BACKEND=zenoh as its clients; both
+#     arms report joint states over Zenoh and the loop runs without a fault.
 # Cleans up its containers and processes on every exit; exits non-zero on any failure.
 # --fresh rebuilds the base and every layer (a cold run); --rm-image drops the test image.
 set -euo pipefail
@@ -84,24 +87,35 @@ python3 -c 'import sys; assert sys.version_info >= (3, 8)' || fail "python3 is n
 
 work=$(mktemp -d /tmp/replica-test-image.XXXXXX)
 containers=()
+bg_pids=()    # process groups started here (setsid), stopped newest first on exit
 server_pid=""
 
-stop_server() {
-  [ -n "$server_pid" ] || return 0
-  # setsid made the server its own process group: buildah run and everything it started.
-  kill -TERM -- "-$server_pid" 2>/dev/null || true
+start_bg() {  # $1: log file, then the command; sets bg_pid
+  local log_file=$1
+  shift
+  setsid "$@" > "$log_file" 2>&1 &
+  bg_pid=$!
+  bg_pids+=("$bg_pid")
+}
+stop_bg() {  # $1: pid of a group leader from start_bg (buildah run and all it started)
+  local pid=$1
+  kill -TERM -- "-$pid" 2>/dev/null || true
   for _ in $(seq 1 60); do
-    kill -0 "$server_pid" 2>/dev/null || break
+    kill -0 "$pid" 2>/dev/null || break
     sleep 0.5
   done
-  kill -KILL -- "-$server_pid" 2>/dev/null || true
-  wait "$server_pid" 2>/dev/null || true
+  kill -KILL -- "-$pid" 2>/dev/null || true
+  wait "$pid" 2>/dev/null || true
+}
+stop_server() {
+  [ -n "$server_pid" ] || return 0
+  stop_bg "$server_pid"
   server_pid=""
 }
 cleanup() {
   local rc=$?
   set +e
-  stop_server
+  for ((i = ${#bg_pids[@]} - 1; i >= 0; i--)); do stop_bg "${bg_pids[i]}"; done
   for c in "${containers[@]}"; do buildah rm "$c" >/dev/null 2>&1; done
   [ "$rm_image" = 1 ] && buildah rmi -f "$image" >/dev/null 2>&1
   rm -rf "$work"
@@ -217,18 +231,20 @@ port=$(free_port)
 ui_port=$(free_port)
 base_url="http://127.0.0.1:$port"
 
-start_server() {  # $1: container, $2: log file
-  setsid buildah run --isolation chroot \
+start_server() {  # $1: container, $2: log file, $3: data folder, then extra buildah run flags
+  local c=$1 log_file=$2 data=$3
+  shift 3
+  start_bg "$log_file" buildah run --isolation chroot \
     --env "REPLICA_API_TOKEN=$token" --env "REPLICA_PORT=$port" --env "REPLICA_UI_PORT=$ui_port" \
-    -v "$work/data:/data" "$1" -- /usr/local/bin/replica-entrypoint > "$2" 2>&1 &
-  server_pid=$!
+    -v "$data:/data" "$@" "$c" -- /usr/local/bin/replica-entrypoint
+  server_pid=$bg_pid
   python3 docker/smoke.py wait "$base_url" "$health_timeout_s" "$server_pid" \
-    || { tail -n 40 "$2" >&2; fail "replica serve did not become healthy"; }
+    || { tail -n 40 "$log_file" >&2; fail "replica serve did not become healthy"; }
 }
 
 t0=$(now)
 log "serve: replica serve on 127.0.0.1:$port (UI $ui_port)"
-start_server "$ctr" "$work/serve.log"
+start_server "$ctr" "$work/serve.log" "$work/data"
 t_ready=$(since "$t0")
 log "serve: healthy after ${t_ready} s"
 # The image's own HEALTHCHECK command, run in the same container as the server.
@@ -244,9 +260,32 @@ log "ok: stopped; /data/replica.sqlite3 owned by replica"
 # --- 6. upgrade: a new container on the same /data -------------------------------------------
 ctr2=$(new_container)
 containers+=("$ctr2")
-start_server "$ctr2" "$work/serve2.log"
+start_server "$ctr2" "$work/serve2.log" "$work/data"
 python3 docker/smoke.py persists "$base_url" "$token" "$work/state.json" \
   || { tail -n 40 "$work/serve2.log" >&2; fail "data did not survive a new container"; }
+stop_server
+
+# --- 7. the compose wiring over Zenoh: router, robot-sim, replica on the zenoh backend -------
+# zenohd's image cannot run here; a Zenoh session in router mode (in the image) stands in.
+zport=$(free_port)
+router="tcp/127.0.0.1:$zport"
+log "zenoh: router on $router, robot-sim and replica as its clients (as in compose.yaml)"
+start_bg "$work/router.log" buildah run --isolation chroot "$ctr2" -- python -c "
+import time
+from sim.zenoh_session import ZenohConfig, open_session
+session = open_session(ZenohConfig(mode='router', listen=('$router',)))
+time.sleep(3600)"
+sleep 2
+start_bg "$work/robot-sim.log" buildah run --isolation chroot "$ctr2" -- \
+  /usr/local/bin/replica-entrypoint replica robot-sim --zenoh-mode client \
+  --zenoh-connect "$router" --robots left_arm,right_arm
+mkdir -p "$work/data-zenoh"
+chown 10001:10001 "$work/data-zenoh"
+start_server "$ctr2" "$work/serve-zenoh.log" "$work/data-zenoh" \
+  --env REPLICA_BACKEND=zenoh --env REPLICA_ZENOH__MODE=client \
+  --env "REPLICA_ZENOH__CONNECT=[\"$router\"]"
+python3 docker/smoke.py zenoh "$base_url" "$token" 90 \
+  || { tail -n 30 "$work/serve-zenoh.log" "$work/robot-sim.log" >&2; fail "Zenoh wiring"; }
 stop_server
 
 t_total=$(since "$t_start")

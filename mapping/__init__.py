@@ -9,19 +9,25 @@ See mapping/README.md.
 """
 
 from mapping.api import METHODS, fit
+from mapping.auto import choose_method
 from mapping.base import FitReport, Map
+from mapping.certified import Certificate, CertifiedMap, fit_cdiff
 from mapping.errors import MappingError, ReplicaError
 from mapping.quality import Quality, quality
 from mapping.serialization import from_dict, register_kind
 
 __all__ = [
     "METHODS",
+    "Certificate",
+    "CertifiedMap",
     "FitReport",
     "Map",
     "MappingError",
     "Quality",
     "ReplicaError",
+    "choose_method",
     "fit",
+    "fit_cdiff",
     "from_dict",
     "quality",
     "register_kind",

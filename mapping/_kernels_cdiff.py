@@ -61,9 +61,63 @@ def _step_disp(y0: float, y1: float, y2: float, C: np.ndarray, W: np.ndarray, s:
     return d0, d1, d2
 
 
-def eval_points(X: np.ndarray, A: np.ndarray, b: np.ndarray, C: np.ndarray, W: np.ndarray,
-                c2: np.ndarray, want_jac: bool, Y: np.ndarray, J: np.ndarray) -> None:
-    """Positions Y (N, 3) and, when want_jac, Jacobians J (N, 3, 3) of X (N, 3)."""
+def _swirl(y0: float, y1: float, y2: float, Sw: np.ndarray, j: int, sign: float,
+           want_jac: bool, D: np.ndarray) -> tuple[float, float, float]:
+    """Swirl j: y -> o + R(sign theta(r), w) (y - o), r = |y - o|, theta(r) = theta0
+    exp(-c2s (r^2 - r0^2)); into D its Jacobian R + (w x R e) (x) grad(theta) (det = 1).
+
+    Sw[j] = (o (3), w (3, unit), theta0, c2s, r0^2).
+    """
+    e0 = y0 - Sw[j, 0]
+    e1 = y1 - Sw[j, 1]
+    e2 = y2 - Sw[j, 2]
+    w0 = Sw[j, 3]
+    w1 = Sw[j, 4]
+    w2 = Sw[j, 5]
+    c2s = Sw[j, 7]
+    th = sign * Sw[j, 6] * math.exp(-c2s * (e0 * e0 + e1 * e1 + e2 * e2 - Sw[j, 8]))
+    c = math.cos(th)
+    sn = math.sin(th)
+    wd = w0 * e0 + w1 * e1 + w2 * e2
+    x0 = w1 * e2 - w2 * e1
+    x1 = w2 * e0 - w0 * e2
+    x2 = w0 * e1 - w1 * e0
+    r0 = c * e0 + sn * x0 + (1.0 - c) * wd * w0
+    r1 = c * e1 + sn * x1 + (1.0 - c) * wd * w1
+    r2 = c * e2 + sn * x2 + (1.0 - c) * wd * w2
+    if want_jac:
+        # R = c I + s [w]x + (1 - c) w w^T
+        D[0, 0] = c + (1.0 - c) * w0 * w0
+        D[0, 1] = -sn * w2 + (1.0 - c) * w0 * w1
+        D[0, 2] = sn * w1 + (1.0 - c) * w0 * w2
+        D[1, 0] = sn * w2 + (1.0 - c) * w1 * w0
+        D[1, 1] = c + (1.0 - c) * w1 * w1
+        D[1, 2] = -sn * w0 + (1.0 - c) * w1 * w2
+        D[2, 0] = -sn * w1 + (1.0 - c) * w2 * w0
+        D[2, 1] = sn * w0 + (1.0 - c) * w2 * w1
+        D[2, 2] = c + (1.0 - c) * w2 * w2
+        # + (w x R e) (x) grad theta, grad theta = -2 c2s theta e
+        u0 = w1 * r2 - w2 * r1
+        u1 = w2 * r0 - w0 * r2
+        u2 = w0 * r1 - w1 * r0
+        g = -2.0 * c2s * th
+        D[0, 0] += u0 * g * e0
+        D[0, 1] += u0 * g * e1
+        D[0, 2] += u0 * g * e2
+        D[1, 0] += u1 * g * e0
+        D[1, 1] += u1 * g * e1
+        D[1, 2] += u1 * g * e2
+        D[2, 0] += u2 * g * e0
+        D[2, 1] += u2 * g * e1
+        D[2, 2] += u2 * g * e2
+    return Sw[j, 0] + r0, Sw[j, 1] + r1, Sw[j, 2] + r2
+
+
+def eval_points(X: np.ndarray, A: np.ndarray, b: np.ndarray, Sw: np.ndarray, C: np.ndarray,
+                W: np.ndarray, c2: np.ndarray, want_jac: bool, Y: np.ndarray,
+                J: np.ndarray) -> None:
+    """Positions Y (N, 3) and, when want_jac, Jacobians J (N, 3, 3) of X (N, 3):
+    affine, then the swirls Sw (n, 9), then the steps."""
     S = C.shape[0]
     D = np.zeros((3, 3))
     M = np.zeros((3, 3))
@@ -79,6 +133,15 @@ def eval_points(X: np.ndarray, A: np.ndarray, b: np.ndarray, C: np.ndarray, W: n
             for a in range(3):
                 for c in range(3):
                     M[a, c] = A[a, c]
+        for j in range(Sw.shape[0]):
+            y0, y1, y2 = _swirl(y0, y1, y2, Sw, j, 1.0, want_jac, D)
+            if want_jac:
+                for a in range(3):
+                    for c in range(3):
+                        T[a, c] = D[a, 0] * M[0, c] + D[a, 1] * M[1, c] + D[a, 2] * M[2, c]
+                for a in range(3):
+                    for c in range(3):
+                        M[a, c] = T[a, c]
         for s in range(S):
             d0, d1, d2 = _step_disp(y0, y1, y2, C, W, s, c2[s], want_jac, D)
             if want_jac:
@@ -101,13 +164,13 @@ def eval_points(X: np.ndarray, A: np.ndarray, b: np.ndarray, C: np.ndarray, W: n
                     J[n, a, c] = M[a, c]
 
 
-def max_gradient(X: np.ndarray, A: np.ndarray, b: np.ndarray, C: np.ndarray, W: np.ndarray,
-                 c2: np.ndarray) -> float:
+def max_gradient(X: np.ndarray, A: np.ndarray, b: np.ndarray, Sw: np.ndarray, C: np.ndarray,
+                 W: np.ndarray, c2: np.ndarray) -> float:
     """The largest Jacobian spectral norm of the map over the points X (N, 3)."""
     n = X.shape[0]
     Y = np.empty((n, 3))
     J = np.empty((n, 3, 3))
-    eval_points(X, A, b, C, W, c2, True, Y, J)
+    eval_points(X, A, b, Sw, C, W, c2, True, Y, J)
     g = 0.0
     for i in range(n):
         g = max(g, spectral_norm3(J[i]))
@@ -163,8 +226,44 @@ def eval_orientation(X: np.ndarray, Q: np.ndarray, P: np.ndarray, Om: np.ndarray
         out[n, 3] = oz / nrm
 
 
-def invert_points(Y: np.ndarray, Ainv: np.ndarray, b: np.ndarray, C: np.ndarray, W: np.ndarray,
-                  c2: np.ndarray, tol: float, max_iter: int, X: np.ndarray) -> int:
+def pose_one(p: np.ndarray, q: np.ndarray, A: np.ndarray, b: np.ndarray, Sw: np.ndarray,
+             C: np.ndarray, W: np.ndarray, c2: np.ndarray, P: np.ndarray, Om: np.ndarray, c2o: float,
+             q0: np.ndarray, has_ori: bool, out: np.ndarray) -> bool:
+    """One pose: out[:3] = position, out[3:] = orientation (w >= 0) of p (3,), q (4,).
+
+    Returns False (out untouched) when p or q is not finite or q is (nearly) zero, so that
+    the caller can raise its usual error; q need not be normalised.
+    """
+    qn = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if not (math.isfinite(p[0] + p[1] + p[2]) and math.isfinite(qn)) or qn < 1e-9:
+        return False
+    X = np.empty((1, 3))
+    X[0, 0] = p[0]
+    X[0, 1] = p[1]
+    X[0, 2] = p[2]
+    Y = np.empty((1, 3))
+    J = np.empty((0, 3, 3))
+    eval_points(X, A, b, Sw, C, W, c2, False, Y, J)
+    out[0] = Y[0, 0]
+    out[1] = Y[0, 1]
+    out[2] = Y[0, 2]
+    Qn = np.empty((1, 4))
+    for i in range(4):
+        Qn[0, i] = q[i] / qn
+    if has_ori:
+        O = np.empty((1, 4))
+        eval_orientation(X, Qn, P, Om, c2o, q0, O)
+        for i in range(4):
+            Qn[0, i] = O[0, i]
+    sgn = -1.0 if Qn[0, 0] < 0 else 1.0
+    for i in range(4):
+        out[3 + i] = sgn * Qn[0, i]
+    return True
+
+
+def invert_points(Y: np.ndarray, Ainv: np.ndarray, b: np.ndarray, Sw: np.ndarray,
+                  C: np.ndarray, W: np.ndarray, c2: np.ndarray, tol: float, max_iter: int,
+                  X: np.ndarray) -> int:
     """Preimages X (N, 3) of Y (N, 3), undoing the steps in reverse order.
 
     Each step y = x + d(x) has Lip(d) < 1 (the certificate), so x = y - d(x) is a contraction
@@ -233,6 +332,9 @@ def invert_points(Y: np.ndarray, Ainv: np.ndarray, b: np.ndarray, C: np.ndarray,
             y0, y1, y2 = x0, x1, x2
         if not ok:
             failed += 1
+        # a swirl keeps r = |y - o|, so its inverse is the rotation by -theta(r)
+        for j in range(Sw.shape[0] - 1, -1, -1):
+            y0, y1, y2 = _swirl(y0, y1, y2, Sw, j, -1.0, False, D)
         z0 = y0 - b[0]
         z1 = y1 - b[1]
         z2 = y2 - b[2]
@@ -287,16 +389,31 @@ def _third_envelope(r: float, sigma: float) -> float:
     return math.exp(-0.5 * u * u) * (u * u * u + 3.0 * u) / (sigma * sigma * sigma)
 
 
+def _fourth_envelope(r: float, sigma: float) -> float:
+    """sup_{s >= r} of a bound of the fourth derivative of the kernel at radius s.
+
+    Along a unit direction the fourth derivative is phi He4(a) / sigma^4 with He4(a) = a^4 -
+    6 a^2 + 3 and |a| <= u = s / sigma, so it is at most exp(-u^2/2) (u^4 + 6 u^2 + 3) /
+    sigma^4, which peaks at u^2 = sqrt(10) - 1 and then decreases. For a symmetric
+    multilinear form the norm equals the sup over equal unit arguments (Banach), so this
+    bounds the whole fourth-derivative tensor.
+    """
+    u = max(r / sigma, 1.4704)
+    u2 = u * u
+    return math.exp(-0.5 * u2) * (u2 * u2 + 6.0 * u2 + 3.0) / (sigma * sigma * sigma * sigma)
+
+
 def _box_bound(cx: float, cy: float, cz: float, hx: float, hy: float, hz: float,
                C: np.ndarray, W: np.ndarray, wn: np.ndarray, sigma: float,
-               D: np.ndarray, T: np.ndarray) -> tuple[float, float]:
+               D: np.ndarray, T: np.ndarray, T3: np.ndarray) -> tuple[float, float]:
     """(||Dd(centre)||_2, an upper bound of ||Dd|| over the box) by Taylor's theorem.
 
-    For x = centre + h in the box: Dd(x) = Dd(c) + D2d(c)[h] + R with ||D2d(c)[h]||_2 <=
-    sqrt(lambda_max(G)) |h| (G the Gram matrix of the exact second derivative at the centre,
-    cancellations included) and
-    ||R|| <= |h|^2 / 2 sum_i |W_i| sup_box |D3 phi_i|; or, when smaller, the zero-order bound
-    sum_i |W_i| sup_box |grad phi_i| (which settles boxes far from every centre at once).
+    For x = centre + h in the box: Dd(x) = Dd(c) + D2d(c)[h] + D3d(c)[h, h] / 2 + R with
+    ||D2d(c)[h]||_2 <= sqrt(lambda_max(G)) |h| (G the Gram matrix of the exact second
+    derivative at the centre), ||D3d(c)[h, h]||_2 <= ||D3d(c)||_F |h|^2 (both exact at the
+    centre, cancellations between the kernels included) and ||R|| <= |h|^3 / 6 sum_i |W_i|
+    sup_box |D4 phi_i|; or, when smaller, the zero-order bound sum_i |W_i| sup_box
+    |grad phi_i| (which settles boxes far from every centre at once).
     """
     c2 = 0.5 / (sigma * sigma)
     s2 = sigma * sigma
@@ -305,6 +422,9 @@ def _box_bound(cx: float, cy: float, cz: float, hx: float, hy: float, hz: float,
             D[a, b] = 0.0
             for c in range(3):
                 T[a, b, c] = 0.0
+    for a in range(3):
+        for m in range(10):
+            T3[a, m] = 0.0
     h3 = 0.0
     z0 = 0.0
     far = 0.0
@@ -324,7 +444,7 @@ def _box_bound(cx: float, cy: float, cz: float, hx: float, hy: float, hz: float,
             far += gmax
             continue
         z0 += gmax
-        h3 += wn[i] * _third_envelope(rmin, sigma)
+        h3 += wn[i] * _fourth_envelope(rmin, sigma)
         k = math.exp(-c2 * (e0 * e0 + e1 * e1 + e2 * e2))
         g = -k / s2
         w0 = W[i, 0]
@@ -347,8 +467,31 @@ def _box_bound(cx: float, cy: float, cz: float, hx: float, hy: float, hz: float,
         h01 = kk * e0 * e1
         h02 = kk * e0 * e2
         h12 = kk * e1 * e2
+        # third derivative of phi_i: k (-e_b e_c e_d / sigma^6 + sym(delta e) / sigma^4),
+        # its 10 distinct entries (b <= c <= d)
+        k6 = -kk / s2
+        t000 = k6 * e0 * e0 * e0 + 3.0 * kk * e0
+        t001 = k6 * e0 * e0 * e1 + kk * e1
+        t002 = k6 * e0 * e0 * e2 + kk * e2
+        t011 = k6 * e0 * e1 * e1 + kk * e0
+        t012 = k6 * e0 * e1 * e2
+        t022 = k6 * e0 * e2 * e2 + kk * e0
+        t111 = k6 * e1 * e1 * e1 + 3.0 * kk * e1
+        t112 = k6 * e1 * e1 * e2 + kk * e2
+        t122 = k6 * e1 * e2 * e2 + kk * e1
+        t222 = k6 * e2 * e2 * e2 + 3.0 * kk * e2
         for a in range(3):
             w = W[i, a]
+            T3[a, 0] += w * t000
+            T3[a, 1] += w * t001
+            T3[a, 2] += w * t002
+            T3[a, 3] += w * t011
+            T3[a, 4] += w * t012
+            T3[a, 5] += w * t022
+            T3[a, 6] += w * t111
+            T3[a, 7] += w * t112
+            T3[a, 8] += w * t122
+            T3[a, 9] += w * t222
             T[a, 0, 0] += w * h00
             T[a, 1, 1] += w * h11
             T[a, 2, 2] += w * h22
@@ -386,14 +529,22 @@ def _box_bound(cx: float, cy: float, cz: float, hx: float, hy: float, hz: float,
     tf = sym_eigmax(g00, g11, g22, g01, g02, g12)
     val = spectral_norm3(D)
     rad = math.sqrt(hx * hx + hy * hy + hz * hz)
-    taylor = val + rad * math.sqrt(tf) * (1.0 + 1e-12) + 0.5 * rad * rad * h3
+    # ||D3d(c)||_F^2 with the multiplicities of the distinct entries (1, 3 or 6)
+    f3 = 0.0
+    for a in range(3):
+        f3 += T3[a, 0] ** 2 + T3[a, 6] ** 2 + T3[a, 9] ** 2
+        f3 += 3.0 * (T3[a, 1] ** 2 + T3[a, 2] ** 2 + T3[a, 3] ** 2 + T3[a, 5] ** 2
+                     + T3[a, 7] ** 2 + T3[a, 8] ** 2)
+        f3 += 6.0 * T3[a, 4] ** 2
+    taylor = (val + rad * math.sqrt(tf) * (1.0 + 1e-12)
+              + 0.5 * rad * rad * math.sqrt(f3) * (1.0 + 1e-12) + rad * rad * rad * h3 / 6.0)
     # `val` leaves out the far centres (at most `far`): a lower bound only up to `far`, which
     # is harmless (lower bounds only decide which boxes to split, never the result)
     return val, (min(taylor, z0) + far) * (1.0 + 1e-12)
 
 
 def _seed_lower(C: np.ndarray, W: np.ndarray, wn: np.ndarray, sigma: float, D: np.ndarray,
-                T: np.ndarray) -> float:
+                T: np.ndarray, T3: np.ndarray) -> float:
     """max ||Dd|| over each centre and the sphere of radius sigma around it (where one
     kernel's gradient peaks) in 26 directions: a good lower bound early prunes most boxes."""
     lower = 0.0
@@ -405,18 +556,62 @@ def _seed_lower(C: np.ndarray, W: np.ndarray, wn: np.ndarray, sigma: float, D: n
                     r = math.sqrt(a * a + b * b + c * c)
                     f = sigma / r if r > 0 else 0.0
                     v, _ = _box_bound(C[i, 0] + a * f, C[i, 1] + b * f, C[i, 2] + c * f,
-                                      0.0, 0.0, 0.0, C, W, wn, sigma, D, T)
+                                      0.0, 0.0, 0.0, C, W, wn, sigma, D, T, T3)
                     lower = max(lower, v)
     return lower
 
 
 def lipschitz_sample(C: np.ndarray, W: np.ndarray, sigma: float) -> float:
-    """A fast estimate (a sampled value, no bound) of Lip(d), for ranking candidate fits."""
+    """A fast estimate (a sampled value, no bound) of Lip(d), for ranking candidate fits:
+    max ||Dd|| over each centre and 26 points at distance sigma around it."""
     K = C.shape[0]
-    wn = np.zeros(K)
+    c2 = 0.5 / (sigma * sigma)
+    D = np.zeros((3, 3))
+    best = 0.0
     for i in range(K):
-        wn[i] = math.sqrt(W[i, 0] ** 2 + W[i, 1] ** 2 + W[i, 2] ** 2)
-    return _seed_lower(C, W, wn, sigma, np.zeros((3, 3)), np.zeros((3, 3, 3)))
+        for a in range(-1, 2):
+            for b in range(-1, 2):
+                for c in range(-1, 2):
+                    r = math.sqrt(a * a + b * b + c * c)
+                    f = sigma / r if r > 0 else 0.0
+                    _step_disp(C[i, 0] + a * f, C[i, 1] + b * f, C[i, 2] + c * f,
+                               C.reshape(1, K, 3), W.reshape(1, K, 3), 0, c2, True, D)
+                    best = max(best, spectral_norm3(D))
+    return best
+
+
+def chol_solve(A: np.ndarray, R: np.ndarray, X: np.ndarray) -> float:
+    """Solve A X = R (A (K, K) symmetric positive definite, R (K, 3)) by Cholesky, in place of
+    LAPACK (whose threads stall on a loaded machine for these small systems). Returns the
+    smallest pivot (<= 0: not positive definite, X undefined)."""
+    K = A.shape[0]
+    L = np.zeros((K, K))
+    pmin = math.inf
+    for j in range(K):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        pmin = min(pmin, s)
+        if s <= 0.0:
+            return s
+        L[j, j] = math.sqrt(s)
+        for i in range(j + 1, K):
+            t = A[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / L[j, j]
+    for c in range(R.shape[1]):
+        for i in range(K):
+            t = R[i, c]
+            for k in range(i):
+                t -= L[i, k] * X[k, c]
+            X[i, c] = t / L[i, i]
+        for i in range(K - 1, -1, -1):
+            t = X[i, c]
+            for k in range(i + 1, K):
+                t -= L[k, i] * X[k, c]
+            X[i, c] = t / L[i, i]
+    return pmin
 
 
 def lipschitz_bound(C: np.ndarray, W: np.ndarray, sigma: float, rel_tol: float,
@@ -424,7 +619,7 @@ def lipschitz_bound(C: np.ndarray, W: np.ndarray, sigma: float, rel_tol: float,
     """A certified upper bound of Lip(d) = sup_x ||Dd(x)||_2 over all of R^3.
 
     d(x) = sum_i W[i] exp(-|x - C[i]|^2 / (2 sigma^2)). Branch and bound over boxes covering
-    the centres' bounding box grown by m sigma: a box's bound is a second-order Taylor bound
+    the centres' bounding box grown by m sigma: a box's bound is a third-order Taylor bound
     around its centre (see `_box_bound`); boxes whose bound
     exceeds both (1 + rel_tol) times the best value seen and `enough` (a bound below `enough`
     is all the caller needs) are split in 8. Outside the grown box
@@ -455,8 +650,8 @@ def lipschitz_bound(C: np.ndarray, W: np.ndarray, sigma: float, rel_tol: float,
         hi2 = max(hi2, C[i, 2])
     D = np.zeros((3, 3))
     T = np.zeros((3, 3, 3))
-    # the largest value at the centres themselves starts the lower bound
-    lower = _seed_lower(C, W, wn, sigma, D, T)
+    T3 = np.zeros((3, 10))
+    lower = _seed_lower(C, W, wn, sigma, D, T, T3)
     # grow m until the outside is negligible against the scale of the field
     m = 4.0
     scale = wsum * math.exp(-0.5) / sigma
@@ -487,7 +682,7 @@ def lipschitz_bound(C: np.ndarray, W: np.ndarray, sigma: float, rel_tol: float,
                 cx = lo0 - m * sigma + (2 * a + 1) * hx
                 cy = lo1 - m * sigma + (2 * b + 1) * hy
                 cz = lo2 - m * sigma + (2 * c + 1) * hz
-                v, u = _box_bound(cx, cy, cz, hx, hy, hz, C, W, wn, sigma, D, T)
+                v, u = _box_bound(cx, cy, cz, hx, hy, hz, C, W, wn, sigma, D, T, T3)
                 lower = max(lower, v)
                 bx[nb, 0] = cx
                 bx[nb, 1] = cy
@@ -525,7 +720,7 @@ def lipschitz_bound(C: np.ndarray, W: np.ndarray, sigma: float, rel_tol: float,
                     ccx = cx + (2 * a - 1) * hx
                     ccy = cy + (2 * b - 1) * hy
                     ccz = cz + (2 * c - 1) * hz
-                    v, uu = _box_bound(ccx, ccy, ccz, hx, hy, hz, C, W, wn, sigma, D, T)
+                    v, uu = _box_bound(ccx, ccy, ccz, hx, hy, hz, C, W, wn, sigma, D, T, T3)
                     lower = max(lower, v)
                     bx[nb, 0] = ccx
                     bx[nb, 1] = ccy
@@ -541,9 +736,9 @@ def lipschitz_bound(C: np.ndarray, W: np.ndarray, sigma: float, rel_tol: float,
 
 _NAMES = (
     "eval_points", "eval_orientation", "invert_points", "lipschitz_bound", "lipschitz_sample",
-    "max_gradient",
+    "max_gradient", "pose_one", "chol_solve",
 )
-_HELPERS = ("_step_disp", "eval_rotvec", "sym_eigmax", "spectral_norm3", "_third_envelope", "_box_bound",
+_HELPERS = ("_step_disp", "_swirl", "eval_rotvec", "sym_eigmax", "spectral_norm3", "_third_envelope", "_fourth_envelope", "_box_bound",
             "_seed_lower")
 
 

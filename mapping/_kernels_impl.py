@@ -416,66 +416,71 @@ def ta_objective(A, W, G, eps2):
 
 @njit(cache=True)
 def ta_minimize(A0, lo, hi, W, G, eps2, maxiter, gtol, ftol):
-    """Minimise F_TA over the box [lo, hi] by projected BFGS (a bounded quasi-Newton method):
-    BFGS directions on the free variables (those not held at a bound by the gradient), a
-    projected Armijo backtracking line search. Returns (A, f, evaluations)."""
+    """Minimise F_TA over the box [lo, hi] (Table I's ranges) by BFGS on the bound-free
+    parameters z with A = c + r sin(z) (c, r the box centre and half-width): a bounded
+    quasi-Newton method whose iterates never leave the box. A0 is moved 2 % inside the box
+    (at a bound, dA/dz = 0 would hold a parameter there). Returns (A, f, evaluations)."""
     n = A0.shape[0]
-    x = np.minimum(np.maximum(A0, lo), hi)
-    f, g = ta_objective(x, W, G, eps2)
+    c = 0.5 * (lo + hi)
+    r = 0.5 * (hi - lo)
+    z = np.empty(n)
+    for i in range(n):
+        a = min(max(A0[i], lo[i] + 0.02 * (hi[i] - lo[i])), hi[i] - 0.02 * (hi[i] - lo[i]))
+        z[i] = math.asin(max(-1.0, min(1.0, (a - c[i]) / r[i])))
+    x = c + r * np.sin(z)
+    f, gx = ta_objective(x, W, G, eps2)
+    g = gx * r * np.cos(z)
     nfev = 1
     H = np.eye(n)
-    free = np.empty(n, dtype=np.bool_)
+    first = True
     d = np.empty(n)
-    xn = np.empty(n)
     for _ in range(maxiter):
-        pg = 0.0
-        for i in range(n):
-            at_lo = x[i] <= lo[i] and g[i] > 0.0
-            at_hi = x[i] >= hi[i] and g[i] < 0.0
-            free[i] = not (at_lo or at_hi)
-            if free[i]:
-                pg = max(pg, abs(g[i]))
-        if pg < gtol:
-            break
         dg = 0.0
         for i in range(n):
             d[i] = 0.0
-            if free[i]:
-                for j in range(n):
-                    if free[j]:
-                        d[i] -= H[i, j] * g[j]
+            for j in range(n):
+                d[i] -= H[i, j] * g[j]
             dg += d[i] * g[i]
         if dg >= 0.0:
-            H[:, :] = 0.0
+            H = np.eye(n)
+            first = True
             dg = 0.0
             for i in range(n):
-                H[i, i] = 1.0
-                d[i] = -g[i] if free[i] else 0.0
+                d[i] = -g[i]
                 dg += d[i] * g[i]
         t = 1.0
+        if first:
+            dn = 0.0
+            for i in range(n):
+                dn = max(dn, abs(d[i]))
+            if dn > 0.1:
+                t = 0.1 / dn
         accepted = False
+        zn = z
         fn = f
-        gn = g
+        gxn = gx
         for _ls in range(40):
-            for i in range(n):
-                xn[i] = min(max(x[i] + t * d[i], lo[i]), hi[i])
-            fn, gn = ta_objective(xn, W, G, eps2)
+            zn = z + t * d
+            fn, gxn = ta_objective(c + r * np.sin(zn), W, G, eps2)
             nfev += 1
-            dec = 0.0
-            for i in range(n):
-                dec += g[i] * (xn[i] - x[i])
-            if fn <= f + 1e-4 * dec:
+            if fn <= f + 1e-4 * t * dg:
                 accepted = True
                 break
             t *= 0.5
         if not accepted:
             break
-        s = xn - x
+        gn = gxn * r * np.cos(zn)
+        s = zn - z
         y = gn - g
         sy = 0.0
+        yy = 0.0
         for i in range(n):
             sy += s[i] * y[i]
+            yy += y[i] * y[i]
         if sy > 1e-16:
+            if first:
+                H = np.eye(n) * (sy / yy)
+                first = False
             Hy = H @ y
             yHy = 0.0
             for i in range(n):
@@ -486,10 +491,12 @@ def ta_minimize(A0, lo, hi, W, G, eps2, maxiter, gtol, ftol):
                         Hy[i] * s[j] + s[i] * Hy[j]
                     ) / sy
         f_old = f
-        for i in range(n):
-            x[i] = xn[i]
+        z = zn
         f = fn
         g = gn
-        if f_old - f <= ftol * max(1.0, abs(f)):
+        gmax = 0.0
+        for i in range(n):
+            gmax = max(gmax, abs(g[i]))
+        if f_old - f <= ftol or gmax < gtol:
             break
-    return x, f, nfev
+    return c + r * np.sin(z), f, nfev

@@ -40,9 +40,19 @@ from mapping.quality import lipschitz_lower_bound
 MIN_KEYPOINTS = 1
 
 #: branch-and-bound effort per step (boxes) before it settles for a looser, still valid bound
-_MAX_BOXES = 200_000
+_MAX_BOXES = 30_000
 #: grid per axis of the fit-time gradient estimate over the keypoints' padded bounding box
 _ESTIMATE_GRID = 6
+#: a step scaled below this share of the residual counts as a stall (candidate abandoned)
+_MIN_STEP = 0.02
+#: a certified bound this many times the largest value seen also abandons the candidate
+_MAX_LOOSENESS = 3.0
+#: most candidates fitted certified (in the order of their sampled ranking) before giving up
+_MAX_CERTIFIED_TRIES = 3
+#: two keypoints whose straight paths come closer than this share of their distance "cross"
+_CROSSING = 0.3
+#: swirl width in units of the swirl's radius
+_SWIRL_WIDTH = 1.5
 _AFFINES = ("similarity", "rigid", "affine", "auto")
 
 
@@ -53,7 +63,9 @@ class Certificate:
     `step_lipschitz[j]` is a proven upper bound of the Lipschitz constant of step j's
     displacement over all of R^3 (each < 1); `step_lipschitz_seen[j]` the largest value the
     bound search met (so the bound is tight to `step_lipschitz[j] / step_lipschitz_seen[j]`).
-    `affine_det` > 0 and `affine_singular_values` describe the affine part. The global bounds
+    `affine_det` > 0 and `affine_singular_values` describe the affine part;
+    `swirl_gradient_bounds[j]` >= sup ||J|| of swirl j (det J = 1 exactly; its inverse is the
+    swirl with the opposite angle, with the same bound). The global bounds
     follow: `gradient_bound` >= sup ||J||, `det_lower_bound` <= inf det J (> 0), and
     `inverse_gradient_bound` >= sup ||J^-1||.
     """
@@ -67,6 +79,7 @@ class Certificate:
     inverse_gradient_bound: float
     lipschitz_rel_tol: float
     orientation_preserving: bool = True
+    swirl_gradient_bounds: tuple[float, ...] = ()
 
     @property
     def valid(self) -> bool:
@@ -74,6 +87,7 @@ class Certificate:
         return (
             self.affine_det > 0
             and all(0 <= L < 1 for L in self.step_lipschitz)
+            and all(math.isfinite(g) and g >= 1 for g in self.swirl_gradient_bounds)
             and self.det_lower_bound > 0
         )
 
@@ -82,6 +96,7 @@ class Certificate:
         d["affine_singular_values"] = list(self.affine_singular_values)
         d["step_lipschitz"] = list(self.step_lipschitz)
         d["step_lipschitz_seen"] = list(self.step_lipschitz_seen)
+        d["swirl_gradient_bounds"] = list(self.swirl_gradient_bounds)
         return d
 
     @classmethod
@@ -97,35 +112,75 @@ class Certificate:
                 inverse_gradient_bound=float(d["inverse_gradient_bound"]),
                 lipschitz_rel_tol=float(d["lipschitz_rel_tol"]),
                 orientation_preserving=bool(d.get("orientation_preserving", True)),
+                swirl_gradient_bounds=tuple(float(x) for x in d.get("swirl_gradient_bounds", ())),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise MappingError(f"d: malformed cdiff certificate ({exc})") from None
 
 
-def make_certificate(M: np.ndarray, L: np.ndarray, seen: np.ndarray, rel_tol: float) -> Certificate:
-    """The certificate of `y -> M y + b` followed by steps with Lipschitz bounds L (S,)."""
+def swirl_gradient_bound(sw: np.ndarray) -> float:
+    """sup ||J|| of a swirl: 1 + theta0 exp(c2s r0^2) max_x 2 x exp(-x) = ... * 2 / e."""
+    return float(1.0 + abs(sw[6]) * math.exp(sw[7] * sw[8]) * 2.0 / math.e)
+
+
+def make_certificate(
+    M: np.ndarray, Sw: np.ndarray, L: np.ndarray, seen: np.ndarray, rel_tol: float
+) -> Certificate:
+    """The certificate of `y -> M y + b`, swirls Sw (n, 9), then steps with Lipschitz bounds
+    L (S,)."""
     sv = np.linalg.svd(M, compute_uv=False)
     det = float(np.linalg.det(M))
     L = np.asarray(L, dtype=float)
+    sb = [swirl_gradient_bound(sw) for sw in np.asarray(Sw).reshape(-1, 9)]
+    gsw = float(np.prod(sb)) if sb else 1.0
     return Certificate(
         affine_det=det,
         affine_singular_values=(float(sv[0]), float(sv[1]), float(sv[2])),
         step_lipschitz=tuple(float(x) for x in L),
         step_lipschitz_seen=tuple(float(x) for x in seen),
-        gradient_bound=float(sv[0] * np.prod(1.0 + L)),
+        gradient_bound=float(sv[0] * gsw * np.prod(1.0 + L)),
         det_lower_bound=float(det * np.prod((1.0 - L) ** 3)),
-        inverse_gradient_bound=float(1.0 / (sv[2] * np.prod(1.0 - L))) if sv[2] > 0 else math.inf,
+        inverse_gradient_bound=(
+            float(gsw / (sv[2] * np.prod(1.0 - L))) if sv[2] > 0 else math.inf
+        ),
         lipschitz_rel_tol=float(rel_tol),
+        swirl_gradient_bounds=tuple(sb),
     )
 
 
 # -- numpy reference evaluation ---------------------------------------------------------------
+def swirl_numpy(
+    Y: np.ndarray, J: np.ndarray | None, sw: np.ndarray
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """A swirl y -> o + R(theta(|y - o|), w) (y - o) of Y (N, 3) (and J (N, 3, 3) <- DS J)."""
+    o, w, th0, c2s, r02 = sw[:3], sw[3:6], sw[6], sw[7], sw[8]
+    E = Y - o
+    th = th0 * np.exp(-c2s * (np.einsum("nj,nj->n", E, E) - r02))
+    c, s = np.cos(th)[:, None], np.sin(th)[:, None]
+    RE = c * E + s * np.cross(w, E) + (1 - c) * (E @ w)[:, None] * w
+    if J is not None:
+        R = c[..., None] * np.eye(3) + s[..., None] * quat.skew(w) + (1 - c)[..., None] * np.outer(w, w)
+        U = np.cross(w, RE)
+        D = R + U[:, :, None] * ((-2.0 * c2s * th)[:, None] * E)[:, None, :]
+        J = D @ J
+    return o + RE, J
+
+
 def position_numpy(
-    X: np.ndarray, M: np.ndarray, b: np.ndarray, C: np.ndarray, W: np.ndarray, c2: np.ndarray
+    X: np.ndarray,
+    M: np.ndarray,
+    b: np.ndarray,
+    Sw: np.ndarray,
+    C: np.ndarray,
+    W: np.ndarray,
+    c2: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Positions (N, 3) and Jacobians (N, 3, 3) of X (N, 3): the vectorised reference."""
     Y = X @ M.T + b
-    J = np.broadcast_to(M, (X.shape[0], 3, 3)).copy()
+    J: np.ndarray = np.broadcast_to(M, (X.shape[0], 3, 3)).copy()
+    for sw in Sw:
+        Y, Jn = swirl_numpy(Y, J, sw)
+        J = Jn  # type: ignore[assignment]
     for s in range(C.shape[0]):
         E = Y[:, None, :] - C[s][None, :, :]  # (N, K, 3)
         k = np.exp(-c2[s] * np.einsum("nkj,nkj->nk", E, E))  # (N, K)
@@ -166,8 +221,12 @@ class CertifiedMap(Map):
         W: np.ndarray,
         sigma: np.ndarray,
         orientation: Mapping[str, Any] | None,
+        swirls: np.ndarray | None = None,
     ) -> None:
         super().__init__(method=method, src=src, dst=dst, report=report)
+        self.Sw = np.ascontiguousarray(
+            np.zeros((0, 9)) if swirls is None else swirls, dtype=float
+        ).reshape(-1, 9)
         self.M = np.ascontiguousarray(M, dtype=float).reshape(3, 3)
         self.b = np.ascontiguousarray(b, dtype=float).reshape(3)
         self.sigma = np.ascontiguousarray(sigma, dtype=float).reshape(-1)
@@ -186,7 +245,7 @@ class CertifiedMap(Map):
                 np.ascontiguousarray(orientation["q0"], dtype=float).reshape(4),
                 float(orientation["sigma_m"]),
             )
-        for a in (self.M, self.b, self.C, self.W, self.c2, self.Minv):
+        for a in (self.M, self.b, self.Sw, self.C, self.W, self.c2, self.Minv):
             a.setflags(write=False)
 
     @property
@@ -204,11 +263,13 @@ class CertifiedMap(Map):
     # -- evaluation -----------------------------------------------------------------------
     def _eval(self, P: np.ndarray, want_jac: bool) -> tuple[np.ndarray, np.ndarray]:
         if not _kernels.enabled():
-            return position_numpy(P, self.M, self.b, self.C, self.W, self.c2)
+            return position_numpy(P, self.M, self.b, self.Sw, self.C, self.W, self.c2)
         P = np.ascontiguousarray(P, dtype=float)
         Y = np.empty_like(P)
         J = np.empty((P.shape[0] if want_jac else 0, 3, 3))
-        _kc.kernels()["eval_points"](P, self.M, self.b, self.C, self.W, self.c2, want_jac, Y, J)
+        _kc.kernels()["eval_points"](
+            P, self.M, self.b, self.Sw, self.C, self.W, self.c2, want_jac, Y, J
+        )
         return Y, J
 
     def _position(self, P: np.ndarray) -> np.ndarray:
@@ -230,17 +291,42 @@ class CertifiedMap(Map):
         )
         return out
 
-    def _position1(self, p: np.ndarray) -> np.ndarray:
-        return self._position(p[None, :])[0]
-
     def _pose1(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         P = p[None, :]
         return self._position(P)[0], self._orientation(P, q[None, :])[0]
 
+    def pose(self, p: Any, wxyz: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Mapped position and orientation (w >= 0) of one pose in one compiled call (the
+        control loop's hot path), or of many (as `Map.pose`)."""
+        if (
+            type(p) is np.ndarray and type(wxyz) is np.ndarray and p.shape == (3,)
+            and wxyz.shape == (4,) and p.dtype == np.float64 and wxyz.dtype == np.float64
+            and _kernels.enabled()
+        ):
+            out = np.empty(7)
+            args = self._pose_args
+            if self.__dict__["_pose_kernel"](p, wxyz, *args, out):
+                return out[:3], out[3:]
+        return super().pose(p, wxyz)
+
+    @property
+    def _pose_args(self) -> tuple[Any, ...]:
+        args = self.__dict__.get("_pose_args_cache")
+        if args is None:
+            if self._ori is None:
+                cen, om, c2, q0 = np.zeros((0, 3)), np.zeros((0, 3)), 1.0, np.array([1.0, 0, 0, 0])
+            else:
+                cen, om, c2, q0, _ = self._ori
+            args = (self.M, self.b, self.Sw, self.C, self.W, self.c2, cen, om, c2, q0,
+                    self._ori is not None)
+            self.__dict__["_pose_args_cache"] = args
+            self.__dict__["_pose_kernel"] = _kc.kernels()["pose_one"]
+        return args
+
     def reference(self, P: np.ndarray, Q: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
         """The numpy reference: (positions (N, 3), Jacobians (N, 3, 3)[, orientations (N, 4)])."""
         P = np.asarray(P, dtype=float).reshape(-1, 3)
-        Y, J = position_numpy(P, self.M, self.b, self.C, self.W, self.c2)
+        Y, J = position_numpy(P, self.M, self.b, self.Sw, self.C, self.W, self.c2)
         if Q is None:
             return Y, J
         Q = quat.normalize(np.asarray(Q, dtype=float).reshape(-1, 4))
@@ -264,15 +350,13 @@ class CertifiedMap(Map):
         X = np.empty_like(Y)
         tol = 1e-13
         if _kernels.enabled():
-            failed = _kc.kernels()["invert_points"](
-                np.ascontiguousarray(Y), self.Minv, self.b, self.C, self.W, self.c2, tol,
-                int(max_iterations), X,
-            )
+            kern = _kc.kernels()
         else:
-            failed = _kc.python_kernels()["invert_points"](
-                np.ascontiguousarray(Y), self.Minv, self.b, self.C, self.W, self.c2, tol,
-                int(max_iterations), X,
-            )
+            kern = _kc.python_kernels()
+        failed = kern["invert_points"](
+            np.ascontiguousarray(Y), self.Minv, self.b, self.Sw, self.C, self.W, self.c2, tol,
+            int(max_iterations), X,
+        )
         res = np.linalg.norm(self._position(X) - Y, axis=1)
         if failed or not (res <= self.inverse_tol_m).all():
             # polish with the generic damped Newton (quadratic near the solution)
@@ -291,6 +375,7 @@ class CertifiedMap(Map):
             "centres": self.C.tolist(),
             "weights": self.W.tolist(),
             "sigma_m": self.sigma.tolist(),
+            "swirls": self.Sw.tolist(),
             "orientation": ori,
             "certificate": self.certificate.to_dict(),
         }
@@ -308,12 +393,16 @@ class CertifiedMap(Map):
                 W=np.asarray(params["weights"], dtype=float),
                 sigma=np.asarray(params["sigma_m"], dtype=float),
                 orientation=params.get("orientation"),
+                swirls=np.asarray(params.get("swirls", []), dtype=float).reshape(-1, 9),
                 **envelope,
             )
         except (KeyError, TypeError, ValueError, np.linalg.LinAlgError) as exc:
             raise MappingError(f"d: malformed cdiff parameters ({exc})") from None
         if not cert.valid or not (
             np.isfinite(m.M).all() and np.isfinite(m.W).all() and (m.sigma > 0).all()
+            and np.isfinite(m.Sw).all()
+            and len(cert.swirl_gradient_bounds) == m.Sw.shape[0]
+            and len(cert.step_lipschitz) == m.n_steps
         ):
             raise MappingError("d: the cdiff certificate or parameters are invalid")
         return m
@@ -362,10 +451,32 @@ def _nn_scale(Q: np.ndarray) -> float:
     return float(np.median(D.min(1)))
 
 
+def _interpolate(Kmat: np.ndarray, R: np.ndarray, tol_m: float, chol: Any) -> np.ndarray:
+    """Weights W with Kmat W = R, leaving out the ill-conditioned modes that carry (almost)
+    none of the residual.
+
+    Nearly coincident keypoints with consistent goals make Kmat nearly singular; exact weights
+    would then be huge and cancelling (steep, and hard to certify) only to move the pair
+    apart by far less than the tolerance. When Cholesky meets a pivot below 1e-4 (a nearly
+    dependent kernel), the eigen-decomposition is used instead, and a mode whose eigenvalue is
+    below 1e-4 of the largest and whose residual content is below tol_m / 2 is dropped: the
+    residual keeps at most that much, and the next step (or the stopping test) deals with it.
+    """
+    W = np.empty_like(R)
+    if chol(Kmat, R, W) > 1e-4:
+        return W
+    lam, V = np.linalg.eigh(Kmat)
+    C = V.T @ R  # (K, 3): the residual in the eigenbasis
+    keep = (lam > 1e-4 * lam[-1]) | (np.sqrt((C**2).sum(1)) > 0.5 * tol_m)
+    keep &= lam > 1e-14 * lam[-1]
+    return V @ (np.where(keep, 1.0 / np.where(keep, lam, 1.0), 0.0)[:, None] * C)
+
+
 @dataclasses.dataclass
 class _Steps:
     M: np.ndarray
     b: np.ndarray
+    Sw: np.ndarray
     C: list[np.ndarray]
     W: list[np.ndarray]
     sigma: list[float]
@@ -379,12 +490,14 @@ def _fit_steps(
     G: np.ndarray,
     M: np.ndarray,
     b: np.ndarray,
+    Sw: np.ndarray,
     *,
     width: float,
     mu: float,
     tol_m: float,
     max_iterations: int,
     bound: Any,
+    chol: Any,
 ) -> _Steps:
     """Interpolating steps after the affine part until every keypoint is within tol_m.
 
@@ -392,7 +505,9 @@ def _fit_steps(
     certified branch and bound, or a sampled estimate when only ranking candidates).
     """
     Q = P @ M.T + b
-    out = _Steps(M, b, [], [], [], [], [], False)
+    for sw in Sw:
+        Q = swirl_numpy(Q, None, sw)[0]
+    out = _Steps(M, b, Sw, [], [], [], [], [], False)
     K = P.shape[0]
     for _ in range(max_iterations + 1):
         R = G - Q
@@ -405,13 +520,17 @@ def _fit_steps(
         D2 = ((Q[:, None, :] - Q[None, :, :]) ** 2).sum(-1)
         Kmat = np.exp(-D2 / (2.0 * sigma**2))
         try:
-            Wt = np.linalg.solve(Kmat, R)
+            Wt = _interpolate(Kmat, R, tol_m, chol)
         except np.linalg.LinAlgError:
             break
         if not np.isfinite(Wt).all():
             break
         Ub, seen = bound(np.ascontiguousarray(Q), np.ascontiguousarray(Wt), sigma)
         t = 1.0 if Ub <= mu else mu / Ub
+        if t < _MIN_STEP or (t < 0.5 and Ub > _MAX_LOOSENESS * seen):
+            # the bound is too loose (ill-conditioned weights) for steps of a useful size:
+            # abandon this candidate (the caller tries the next one)
+            break
         W = t * Wt
         out.C.append(Q.copy())
         out.W.append(W)
@@ -433,7 +552,7 @@ def _build(
 ) -> CertifiedMap:
     K = P.shape[0]
     S = len(st.sigma)
-    cert = make_certificate(st.M, np.array(st.L), np.array(st.seen), rel_tol)
+    cert = make_certificate(st.M, st.Sw, np.array(st.L), np.array(st.seen), rel_tol)
     return CertifiedMap(
         method="cdiff",
         src=P,
@@ -445,23 +564,70 @@ def _build(
         W=np.array(st.W).reshape(S, K, 3) if S else np.zeros((0, K, 3)),
         sigma=np.array(st.sigma),
         orientation=orientation,
+        swirls=st.Sw,
     )
 
 
+def _uncrossing_swirls(
+    Q: np.ndarray, G: np.ndarray, width: float, max_swirls: int = 3
+) -> np.ndarray:
+    """Swirls (n, 9) that keep keypoints from (nearly) colliding on their way to the goals.
+
+    The steps move every keypoint along the straight line to its goal; when two lines nearly
+    meet at the same time (two keypoints swapped, or turned about each other), the map must
+    squeeze them past each other: steep. Before the steps, a swirl about the midpoint of the
+    worst such pair turns the sphere through both keypoints (radius r0) by the rotation that
+    aligns their difference with their goals' difference; inner spheres turn more, outer
+    ones less (theta(r) = theta0 exp(-(r^2 - r0^2) / (2 (width r0)^2))), every sphere rigidly,
+    so det J = 1 and the inverse is the opposite swirl. Up to max_swirls pairs, worst first.
+    """
+    out = []
+    for _ in range(max_swirls):
+        R = G - Q
+        U = Q[:, None, :] - Q[None, :, :]
+        V = R[:, None, :] - R[None, :, :]
+        vv = (V**2).sum(-1)
+        t = np.clip(-(U * V).sum(-1) / np.where(vv > 0, vv, 1.0), 0.0, 1.0)
+        dmin = np.sqrt(((U + t[..., None] * V) ** 2).sum(-1))
+        scale = np.maximum(np.sqrt((U**2).sum(-1)), np.sqrt(((U + V) ** 2).sum(-1)))
+        sev = dmin / np.where(scale > 0, scale, 1.0)
+        np.fill_diagonal(sev, np.inf)
+        i, j = np.unravel_index(np.argmin(sev), sev.shape)
+        if sev[i, j] >= _CROSSING:
+            break
+        rv = quat.rotation_between(Q[i] - Q[j], G[i] - G[j])
+        th0 = float(np.linalg.norm(rv))
+        if th0 < 1e-6:
+            break
+        r0 = 0.5 * float(np.linalg.norm(Q[i] - Q[j]))
+        sw = np.concatenate([0.5 * (Q[i] + Q[j]), rv / th0,
+                             [th0, 0.5 / (width * r0) ** 2, r0 * r0]])
+        Q = swirl_numpy(Q, None, sw)[0]
+        out.append(sw)
+    return np.array(out).reshape(-1, 9)
+
+
 def _estimate_points(P: np.ndarray) -> np.ndarray:
-    """Where the fit estimates the max gradient: a grid over the keypoints' padded box."""
+    """Where the fit estimates the max gradient: a grid over the keypoints' padded box, the
+    keypoints and points around each at a third of the nearest-neighbour distance."""
     lo, hi = P.min(0), P.max(0)
     ext = max(float((hi - lo).max()), 1e-3)
     lo = lo - 0.1 * ext
     hi = hi + 0.1 * ext
     axes = [np.linspace(lo[i], hi[i], _ESTIMATE_GRID) for i in range(3)]
     X = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    return np.concatenate([X, P])
+    if P.shape[0] < 2:
+        return np.concatenate([X, P])
+    D = np.sqrt(((P[:, None, :] - P[None, :, :]) ** 2).sum(-1))
+    np.fill_diagonal(D, np.inf)
+    r = D.min(1)[:, None, None] / 3.0
+    around = (P[:, None, :] + r * np.vstack([np.eye(3), -np.eye(3)])[None]).reshape(-1, 3)
+    return np.concatenate([X, P, around])
 
 
 def _gradient_estimate(m: CertifiedMap, X: np.ndarray) -> float:
     if _kernels.enabled():
-        return float(_kc.kernels()["max_gradient"](X, m.M, m.b, m.C, m.W, m.c2))
+        return float(_kc.kernels()["max_gradient"](X, m.M, m.b, m.Sw, m.C, m.W, m.c2))
     J = m._jacobian(X)
     return float(np.linalg.norm(J, 2, axis=(1, 2)).max())
 
@@ -506,7 +672,7 @@ def fit_cdiff(
     Options: `tol_m` largest keypoint error [m] at which the steps stop; `max_iterations`
     most steps; `mu` in (0, 1), the largest certified Lipschitz constant of one step;
     `width` kernel width in units of the keypoints' median nearest-neighbour distance, or
-    "auto" (the lowest estimated gradient of 0.75, 1 and 1.5); `affine` "similarity",
+    "auto" (the lowest estimated gradient of 0.5, 0.75, 1 and 1.5); `affine` "similarity",
     "rigid", "affine" (least squares, when orientation-preserving) or "auto" (the best);
     `max_gradient` (None: no limit) the steepest map the operator accepts: if the exact map's
     estimated max gradient exceeds it, the best map under the limit is returned, with its
@@ -521,7 +687,7 @@ def fit_cdiff(
     mu = validate.positive("mu", mu, upper=1.0)
     if isinstance(width, str):
         validate.choice("width", width, ("auto",))
-        widths = (1.0, 0.75, 1.5)
+        widths = (1.0, 0.5, 0.75, 1.5)
     else:
         widths = (validate.positive("width", width),)
     affine = validate.choice("affine", affine, _AFFINES)
@@ -533,7 +699,9 @@ def fit_cdiff(
 
     def certified(Q: np.ndarray, W: np.ndarray, sigma: float) -> tuple[float, float]:
         upper, seen, _ = lip(Q, W, sigma, rel_tol, mu, _MAX_BOXES)
-        return upper, seen
+        # sum_i |W_i| max|grad phi| is always valid: the fallback when the search ran out
+        crude = float(np.sqrt((W**2).sum(1)).sum()) * math.exp(-0.5) / sigma * (1 + 1e-12)
+        return min(upper, crude), seen
 
     def sampled(Q: np.ndarray, W: np.ndarray, sigma: float) -> tuple[float, float]:
         v = sample(Q, W, sigma)
@@ -557,24 +725,44 @@ def fit_cdiff(
     X = _estimate_points(P)
     blank = FitReport("cdiff", 0.0, 0.0, (), 0, False, 0.0)
 
-    def attempt(goal: np.ndarray, Mb: tuple[np.ndarray, np.ndarray], w: float, bound: Any):
+    def attempt(goal: np.ndarray, Mb: tuple[np.ndarray, ...], w: float, bound: Any):
         st = _fit_steps(P, goal, *Mb, width=w, mu=mu, tol_m=tol_m,
-                        max_iterations=max_iterations, bound=bound)
+                        max_iterations=max_iterations, bound=bound, chol=kern["chol_solve"])
         m = _build(P, G, st, rel_tol, blank, ori)
         return m, st, _gradient_estimate(m, X)
 
     # rank the candidates with sampled step bounds (fast), then fit the best one certified
-    cands = [(name, Mb, w) for name, Mb in affines
-             for w in (widths if P.shape[0] >= 3 else widths[:1])]
+    if P.shape[0] < 3:
+        widths = widths[:1]
+    elif P.shape[0] > 10 and len(widths) > 1:
+        # many keypoints: wide kernels are ill-conditioned and never won in the benchmarks
+        widths = tuple(w for w in widths if w <= 1.0)
+    cands = []
+    for name, (M0, b0) in affines:
+        Sw = _uncrossing_swirls(P @ M0.T + b0, G, _SWIRL_WIDTH) if P.shape[0] >= 3 else None
+        for w in widths:
+            cands.append((name, (M0, b0, np.zeros((0, 9))), w))
+            if Sw is not None and Sw.shape[0]:
+                cands.append((name + "+swirl", (M0, b0, Sw), w))
+    order = [0]
     if len(cands) > 1:
         ranked = []
         for i, (_, Mb, w) in enumerate(cands):
             _, st, g = attempt(G, Mb, w, sampled)
             ranked.append((not st.converged, g, i))
-        name, Mb, w = cands[min(ranked)[2]]
-    else:
-        name, Mb, w = cands[0]
-    m, st, g_exact = attempt(G, Mb, w, certified)
+        order = [i for _, _, i in sorted(ranked)]
+    best = None
+    tries = 0
+    for i in order[:_MAX_CERTIFIED_TRIES]:
+        name, Mb, w = cands[i]
+        tries += 1
+        m, st, g_exact = attempt(G, Mb, w, certified)
+        if best is None or (not st.converged, g_exact) < (not best[1].converged, best[2]):
+            best = (m, st, g_exact, name, Mb, w)
+        if st.converged:
+            break
+    assert best is not None
+    m, st, g_exact, name, Mb, w = best
 
     def attempt_certified(goal, Mb, w):
         return attempt(goal, Mb, w, certified)
@@ -586,10 +774,12 @@ def fit_cdiff(
         "gradient_estimate": g_exact,
         "lipschitz_lower_bound": lipschitz_lower_bound(P, G),
         "limited": False,
+        "candidates": len(cands),
+        "certified_fits": tries,
     }
     message = ""
     goal = G
-    if limit is not None and g_exact > limit:
+    if limit is not None and (g_exact > limit or not st.converged):
         m, st, goal, g_lim, blend = _limited(P, G, limit, Mb, w, attempt_certified)
         details.update(limited=True, blend=blend, gradient_estimate=g_lim,
                        exact_gradient_estimate=g_exact, affine=name)
@@ -599,10 +789,13 @@ def fit_cdiff(
             f"keypoints {blend:.0%} of the way from the affine fit to their goals"
         )
     elif not st.converged:
-        message = (
-            f"the keypoints need a steep map (Lipschitz lower bound "
-            f"{details['lipschitz_lower_bound']:.3g}); not within tol_m after "
-            f"{max_iterations} steps: raise max_iterations or set max_gradient"
+        i, j = _steepest_pair(P, G)
+        raise MappingError(
+            f"src: cdiff cannot interpolate these keypoints within {max_iterations} steps: "
+            f"keypoints {i} and {j} are {np.linalg.norm(P[i] - P[j]) * 1e3:.3g} mm apart in src "
+            f"but {np.linalg.norm(G[i] - G[j]) * 1e3:.3g} mm in dst, so any exact map needs a "
+            f"gradient of at least {details['lipschitz_lower_bound']:.3g}; set max_gradient "
+            "for the best map under a limit, or raise max_iterations"
         )
     rep = measured_report(
         m, "cdiff", G, sq, dq, iterations=m.n_steps,
@@ -614,18 +807,28 @@ def fit_cdiff(
     rep = dataclasses.replace(rep, certificate=m.certificate, fit_s=time.perf_counter() - t0)
     out = CertifiedMap(
         method="cdiff", src=P, dst=G, report=rep, M=m.M, b=m.b, C=m.C, W=m.W,
-        sigma=m.sigma, orientation=ori,
+        sigma=m.sigma, orientation=ori, swirls=m.Sw,
     )
     if not np.isfinite(out._position(P)).all():
         raise MappingError("src: cdiff produced a non-finite map (degenerate keypoints)")
     return out
 
 
+def _steepest_pair(P: np.ndarray, G: np.ndarray) -> tuple[int, int]:
+    """The keypoint pair (i < j) with the largest |g_i - g_j| / |p_i - p_j|."""
+    dp = np.sqrt(((P[:, None, :] - P[None, :, :]) ** 2).sum(-1))
+    dg = np.sqrt(((G[:, None, :] - G[None, :, :]) ** 2).sum(-1))
+    np.fill_diagonal(dp, np.inf)
+    i, j = np.unravel_index(np.argmax(dg / dp), dp.shape)
+    return int(min(i, j)), int(max(i, j))
+
+
 def _limited(P, G, limit, Mb, w, attempt):
     """The best map under a gradient limit: bisect the share of the way from the affine fit's
     image of the keypoints to their goals (the affine part is scaled down if it alone is too
-    steep)."""
-    M, b = Mb
+    steep; no swirl: the compromise stays close to the affine fit)."""
+    M, b = Mb[0], Mb[1]
+    none = np.zeros((0, 9))
     smax = float(np.linalg.svd(M, compute_uv=False)[0])
     if smax > limit:
         c = P.mean(0)
@@ -633,12 +836,12 @@ def _limited(P, G, limit, Mb, w, attempt):
         b = G.mean(0) - M @ c
     base = P @ M.T + b
     lo, hi = 0.0, 1.0
-    m, st, g = attempt(base, (M, b), w)
+    m, st, g = attempt(base, (M, b, none), w)
     best = (m, st, base, g, 0.0)
     for _ in range(8):
         mid = 0.5 * (lo + hi)
         goal = base + mid * (G - base)
-        m, st, g = attempt(goal, (M, b), w)
+        m, st, g = attempt(goal, (M, b, none), w)
         if g <= limit:
             lo = mid
             best = (m, st, goal, g, mid)

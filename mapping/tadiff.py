@@ -117,7 +117,7 @@ def fit_twisted_affine(
     twists = [(0.0, 0.0), (np.pi, 0.0), (0.0, np.pi), (np.pi, np.pi)]
     best = (math.inf, None)
     n_eval = 0
-    use_kernel = _kernels.enabled() if optimizer == "auto" else optimizer == "projected-bfgs"
+    use_kernel = _kernels.enabled() if optimizer == "auto" else optimizer == "bfgs"
     for phi0, theta0 in twists:
         Wt = apply_twist(X, twist_mode, phi0, theta0, rho_sig)
         for r in refl:
@@ -131,7 +131,7 @@ def fit_twisted_affine(
                 A0 = np.clip(A0, _LO, _HI)
                 if use_kernel:
                     x, f, nfev = _kernels.ta_minimize(
-                        A0, _LO, _HI, W, Gc, _EPS2, maxiter, 1e-10, 1e-13
+                        A0, _LO, _HI, W, Gc, _EPS2, maxiter, 1e-10, 1e-10
                     )
                 else:
                     res = minimize(

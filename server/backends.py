@@ -5,7 +5,11 @@
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
 from typing import TYPE_CHECKING
+
+STARTUP_WAIT_S = 3.0
 
 if TYPE_CHECKING:
     from server.settings import Settings, ZenohSettings
@@ -14,19 +18,33 @@ if TYPE_CHECKING:
 
 
 def zenoh_config(zs: ZenohSettings) -> ZenohConfig:
-    """Map `ZenohSettings` into `sim.zenoh_backend.ZenohConfig`."""
+    """Map `ZenohSettings` into `sim.zenoh_backend.ZenohConfig`.
+
+    The Zenoh JSON5 file is `zenoh.config_file` (`REPLICA_ZENOH__CONFIG_FILE`,
+    `--zenoh-config`), or else the file named by `REPLICA_ZENOH_CONFIG`.
+    """
+    from sim.errors import BackendError
     from sim.zenoh_backend import ZenohConfig
 
-    return ZenohConfig(
-        mode=zs.mode,
-        connect=tuple(zs.connect),
-        listen=tuple(zs.listen),
-        config_file=zs.config_file,
-        namespace_prefix=zs.namespace_prefix,
-        state_timeout_s=zs.state_timeout_s,
-        namespaces=dict(getattr(zs, "namespaces", {}) or {}),
-        joint_names={k: tuple(v) for k, v in (getattr(zs, "joint_names", {}) or {}).items()},
-    )
+    config_file = zs.config_file
+    if config_file is None and os.environ.get("REPLICA_ZENOH_CONFIG"):
+        config_file = Path(os.environ["REPLICA_ZENOH_CONFIG"])
+    try:
+        return ZenohConfig(
+            mode=zs.mode,
+            connect=tuple(zs.connect),
+            listen=tuple(zs.listen),
+            config_file=config_file,
+            namespace_prefix=zs.namespace_prefix,
+            state_timeout_s=zs.state_timeout_s,
+            namespaces=dict(zs.namespaces),
+            joint_names={k: tuple(v) for k, v in zs.joint_names.items()},
+            gripper_joint=zs.gripper_joint,
+        )
+    except BackendError as exc:
+        from server.errors import SettingsError
+
+        raise SettingsError(str(exc)) from None
 
 
 def build_backend(settings: Settings, cell: object) -> RobotBackend:
@@ -42,7 +60,11 @@ def build_backend(settings: Settings, cell: object) -> RobotBackend:
         from sim.zenoh_backend import ZenohBackend
 
         robots = tuple(arm.name for arm in cell.arms)  # type: ignore[attr-defined]
-        return ZenohBackend(robots, zenoh_config(settings.zenoh))
+        backend = ZenohBackend(robots, zenoh_config(settings.zenoh))
+        # Give arms that are already up a moment to report, so the loop does not start with a
+        # "no joint state yet" fault; arms that come later are picked up after a reset.
+        backend.wait_for_states(STARTUP_WAIT_S)
+        return backend
     from server.errors import SettingsError
 
     raise SettingsError(f"backend: unknown backend '{settings.backend}' (use mujoco or zenoh)")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import re
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -48,6 +49,20 @@ def _loc_field(loc: tuple[Any, ...]) -> str | None:
     # Union bodies add the model name to the location; drop it for a clean path.
     parts = [p for p in parts if not _is_model(p)]
     return ".".join(parts) or None
+
+
+def _allowed_methods(app: Any, path: str) -> list[str]:
+    table = getattr(app.state, "allowed_methods", None)
+    if table is None:
+        table = []
+        for template, ops in app.openapi().get("paths", {}).items():
+            pattern = re.sub(r"\\{[^/]+?\\}", "[^/]+", re.escape(template))
+            table.append((re.compile(f"^{pattern}$"), sorted(m.upper() for m in ops)))
+        app.state.allowed_methods = table
+    for regex, methods in table:
+        if regex.match(path):
+            return methods
+    return []
 
 
 def _is_model(part: Any) -> bool:
@@ -111,9 +126,23 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        if exc.status_code == 400:
+            # FastAPI's "error parsing the body" (e.g. invalid UTF-8): the same class as
+            # malformed JSON, so the same answer.
+            return error_response(
+                422, "validation_error", f"body: cannot be parsed ({exc.detail})", "body"
+            )
         code = _CODES.get(exc.status_code, "error")
         message = exc.detail if isinstance(exc.detail, str) else code.replace("_", " ")
-        return error_response(exc.status_code, code, message, headers=exc.headers)
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:
+            # Starlette lists only the methods of the one route it matched; a path often has
+            # several routes (one per method), so answer with all of them.
+            allowed = _allowed_methods(request.app, request.url.path)
+            if allowed:
+                headers["Allow"] = ", ".join(allowed)
+                message = f"method {request.method} not allowed here; use {', '.join(allowed)}"
+        return error_response(exc.status_code, code, message, headers=headers or None)
 
     @app.exception_handler(ReplicaError)
     async def _replica_error(request: Request, exc: ReplicaError) -> JSONResponse:

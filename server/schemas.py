@@ -21,7 +21,7 @@ Wxyz = Annotated[list[Component], Field(min_length=4, max_length=4, examples=[[1
 Vector3 = Annotated[list[Finite], Field(min_length=3, max_length=3, examples=[[0.1, 0, 0]])]
 Name = Annotated[str, Field(pattern=NAME_PATTERN, examples=["left"])]
 
-_STRICT = ConfigDict(extra="forbid")
+_STRICT = ConfigDict(extra="forbid", strict=True)
 
 
 class ErrorDetail(BaseModel):
@@ -38,6 +38,7 @@ class ErrorBody(BaseModel):
 class KeypointIn(BaseModel):
     model_config = ConfigDict(
         extra="forbid",
+        strict=True,
         json_schema_extra={"examples": [{"position": [0.5, 0.2, 1.2], "source": "manual"}]},
     )
     position: Position = Field(description="Position [m] in the workspace frame.")
@@ -48,6 +49,7 @@ class KeypointIn(BaseModel):
 class NamedKeypointIn(KeypointIn):
     model_config = ConfigDict(
         extra="forbid",
+        strict=True,
         json_schema_extra={
             "examples": [{"name": "red", "position": [0.5, 0.2, 1.2], "source": "manual"}]
         },
@@ -76,6 +78,7 @@ class KeypointOut(BaseModel):
 class WorkspaceIn(BaseModel):
     model_config = ConfigDict(
         extra="forbid",
+        strict=True,
         json_schema_extra={
             "examples": [
                 {
@@ -126,6 +129,7 @@ class WorkspaceList(BaseModel):
 class MapIn(BaseModel):
     model_config = ConfigDict(
         extra="forbid",
+        strict=True,
         json_schema_extra={
             "examples": [
                 {"primary": "left", "follower": "right", "method": "tadiff", "options": {}}
@@ -179,6 +183,7 @@ class MapList(BaseModel):
 class PoseIn(BaseModel):
     model_config = ConfigDict(
         extra="forbid",
+        strict=True,
         json_schema_extra={"examples": [{"position": [0.6, 0.3, 1.1], "wxyz": [1, 0, 0, 0]}]},
     )
     position: Position
@@ -189,6 +194,7 @@ class PoseIn(BaseModel):
 class EvaluateOne(PoseIn):
     model_config = ConfigDict(
         extra="forbid",
+        strict=True,
         json_schema_extra={"examples": [{"position": [0.6, 0.3, 1.1], "wxyz": [1, 0, 0, 0]}]},
     )
     jacobian: bool = Field(False, description="Also return the 3x3 position Jacobian.")
@@ -197,6 +203,7 @@ class EvaluateOne(PoseIn):
 class EvaluateBatch(BaseModel):
     model_config = ConfigDict(
         extra="forbid",
+        strict=True,
         json_schema_extra={"examples": [{"poses": [{"position": [0.6, 0.3, 1.1]}]}]},
     )
     poses: list[PoseIn] = Field(min_length=1, max_length=10_000)
@@ -218,6 +225,7 @@ class PoseBatchOut(BaseModel):
 class TargetIn(BaseModel):
     model_config = ConfigDict(
         extra="forbid",
+        strict=True,
         json_schema_extra={"examples": [{"position": [0.6, 0.3, 1.1], "wxyz": [1, 0, 0, 0]}]},
     )
     position: Position
@@ -225,7 +233,9 @@ class TargetIn(BaseModel):
 
 
 class AssignIn(BaseModel):
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"map_id": 1}]})
+    model_config = ConfigDict(
+        extra="forbid", strict=True, json_schema_extra={"examples": [{"map_id": 1}]}
+    )
     map_id: int | None = Field(description="Map that drives this follower; null for none.")
     force: bool = Field(False, description="Accept a map steeper than control.max_gradient.")
 

@@ -50,6 +50,13 @@ class ZenohSettings(BaseModel):
     listen: list[str] = Field(default_factory=list, description="Endpoints to listen on.")
     namespace_prefix: str = Field("", description="Bridge namespace prefixed to every key.")
     state_timeout_s: float = Field(0.1, gt=0, description="Joint states older than this: fault.")
+    namespaces: dict[str, str] = Field(
+        default_factory=dict, description="Robot -> ROS namespace of its driver (default: name)."
+    )
+    joint_names: dict[str, list[str]] = Field(
+        default_factory=dict, description="Robot -> joint names (default: the UR driver's)."
+    )
+    gripper_joint: str = Field("gripper", description="Gripper joint name in joint_states.")
 
 
 class Settings(BaseSettings):

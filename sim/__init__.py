@@ -6,8 +6,10 @@ from sim.errors import AdmissionError, BackendError, SimError, TargetError
 from sim.loop import ControlLoop
 from sim.loop_config import LoopConfig
 from sim.mujoco_backend import MujocoBackend
+from sim.robot_sim import RobotSim, RobotSimConfig
 from sim.scene import build_model, build_spec
 from sim.snapshot import LoopSnapshot, RobotSnapshot
+from sim.zenoh_backend import ZenohBackend, ZenohConfig
 
 __all__ = [
     "AdmissionError",
@@ -20,9 +22,13 @@ __all__ = [
     "LoopSnapshot",
     "MujocoBackend",
     "RobotBackend",
+    "RobotSim",
+    "RobotSimConfig",
     "RobotSnapshot",
     "SimError",
     "TargetError",
+    "ZenohBackend",
+    "ZenohConfig",
     "build_model",
     "build_spec",
     "paper_cell",

@@ -92,7 +92,7 @@ def encode_joint_state(
     """CDR bytes of a `sensor_msgs/msg/JointState` (positions etc. (n,) in `names` order)."""
     ts = typestore()
     sec = int(np.floor(stamp_s))
-    nanosec = min(int(round((stamp_s - sec) * 1e9)), 999_999_999)
+    nanosec = min(round((stamp_s - sec) * 1e9), 999_999_999)
     header = ts.types["std_msgs/msg/Header"](
         stamp=ts.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec),
         frame_id=frame_id,

@@ -106,7 +106,9 @@ class ArmConfig:
         if not self.name or "/" in self.name or not self.name.isidentifier():
             raise SimError(f"arm name: {self.name!r} must be a non-empty identifier without '/'")
         if self.role not in ("primary", "follower"):
-            raise SimError(f"arm {self.name}: role must be 'primary' or 'follower', not {self.role!r}")
+            raise SimError(
+                f"arm {self.name}: role must be 'primary' or 'follower', not {self.role!r}"
+            )
         for label in ("T_world_base", "T_world_workspace"):
             T = np.asarray(getattr(self, label), dtype=float)
             if T.shape != (4, 4) or not np.all(np.isfinite(T)):
@@ -132,7 +134,7 @@ class ArmConfig:
         object.__setattr__(self, "home_q", _frozen(q))
 
     @property
-    def T_workspace_base(self) -> np.ndarray:
+    def T_workspace_base(self) -> np.ndarray:  # noqa: N802 - the T_a_b pose convention
         """(4, 4) pose of the base in the workspace frame."""
         return np.linalg.inv(self.T_world_workspace) @ self.T_world_base
 

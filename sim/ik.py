@@ -101,6 +101,7 @@ class IkSolver:
             mink.VelocityLimit(self.model, velocities),
         ]
         self._jacp = np.zeros((3, self.model.nv))
+        self._jac_cache: dict[str, np.ndarray] = {}
 
     def set_joint_positions(self, positions: Mapping[str, np.ndarray]) -> None:
         """Measured joint positions per robot (6,) [rad]; runs forward kinematics."""
@@ -108,6 +109,7 @@ class IkSolver:
         for robot, adr in self._qadr.items():
             q[adr] = positions[robot]
         self.configuration.update(q)
+        self._jac_cache.clear()
 
     def tcp_pose(self, robot: str) -> tuple[np.ndarray, np.ndarray]:
         """World pose of the robot's tcp at the last set positions: (3,) [m], (4,) wxyz."""
@@ -118,9 +120,15 @@ class IkSolver:
         return d.site_xpos[sid].copy(), wxyz
 
     def tcp_linear_jacobian(self, robot: str) -> np.ndarray:
-        """(3, 6) linear tcp Jacobian (world frame) of the robot's joints."""
-        mujoco.mj_jacSite(self.model, self.configuration.data, self._jacp, None, self._site[robot])
-        return self._jacp[:, self._dadr[robot]].copy()
+        """(3, 6) linear tcp Jacobian (world frame) of the robot's joints at the last set
+        positions (computed once per `set_joint_positions`; do not modify)."""
+        J = self._jac_cache.get(robot)
+        if J is None:
+            mujoco.mj_jacSite(
+                self.model, self.configuration.data, self._jacp, None, self._site[robot]
+            )
+            J = self._jac_cache[robot] = self._jacp[:, self._dadr[robot]].copy()
+        return J
 
     def solve(
         self,

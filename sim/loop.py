@@ -17,12 +17,15 @@ Each tick (default 500 Hz, on its own thread with a steady clock, or stepped wit
 Only the loop's thread touches the backend's physics and the IK model while it runs; other
 threads call the setters (which take a lock and copy) and read `snapshot()`.
 
-Time: the loop's own clock advances by exactly `dt` per tick (`loop_time_s`), so the
-watchdog, blends and velocity estimates behave identically in real time and in `run_ticks`.
+Time: the loop's own clock (`loop_time_s`) advances by `dt` per tick in `run_ticks`, and by the
+time that really passed (at least `dt`, at most 4 `dt`) on the thread, so the watchdog, blends,
+velocity estimates and the twin's physics stay in step with the world even when a tick is late.
 """
 
 from __future__ import annotations
 
+import contextlib
+import sys
 import threading
 import time
 from collections.abc import Mapping
@@ -32,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from sim.backend import RobotBackend
-from sim.config import CellConfig
+from sim.config import DOWN_WXYZ, HOME_TCP_M, CellConfig
 from sim.errors import AdmissionError, BackendError, SimError, TargetError
 from sim.ik import IkSolver
 from sim.loop_config import LoopConfig
@@ -54,9 +57,6 @@ from sim.safety import (
     smoothstep_rate,
 )
 from sim.snapshot import LoopSnapshot, RobotSnapshot, frozen_array
-
-_NAN3 = np.full(3, np.nan)
-_NAN4 = np.full(4, np.nan)
 
 
 @dataclass
@@ -185,6 +185,8 @@ class ControlLoop:
         self._stop_event = threading.Event()
         self._stepping = threading.Lock()  # one ticker at a time (thread or run_ticks)
         self._listeners: list[Any] = []
+        self._old_switch_interval: float | None = None
+        self._last_tick_s = 0.0
 
         # Operator inputs (under _lock).
         self._target_p: np.ndarray | None = None
@@ -257,10 +259,9 @@ class ControlLoop:
             self._engage_request = False
             self._fault = "e-stop"
         for robot in self._arms:
-            try:
+            # Best effort: the loop keeps commanding zero; the fault is already latched.
+            with contextlib.suppress(BackendError):
                 self.backend.send_joint_velocities(robot, np.zeros(6))
-            except BackendError:
-                pass  # the loop keeps commanding zero; the fault is already latched
 
     def reset(self) -> None:
         """Clear the e-stop and faults; the loop stays disengaged."""
@@ -297,6 +298,22 @@ class ControlLoop:
                     raise SimError(f"map: has no {attr}() method (not a mapping.Map?)")
             if not force:
                 self._admit(robot, map)
+            # Evaluate once here, on the caller's thread: a map whose first call compiles
+            # kernels (or fails) must not stall or fault the loop's thread.
+            with self._lock:
+                probe = self._target_p, self._target_q
+            p = (
+                probe[0]
+                if probe[0] is not None
+                else self._arms[self._primary].workspace.clamp(
+                    np.array(HOME_TCP_M), np.array(DOWN_WXYZ)
+                )
+            )
+            q = probe[1] if probe[1] is not None else np.array(DOWN_WXYZ)
+            try:
+                _apply_map(map, p, q)
+            except Exception as exc:
+                raise SimError(f"map for {robot}: evaluating it failed: {exc}") from exc
         with self._lock:
             if self._engaged and self.config.blend_s > 0 and (map is not arm.map):
                 arm.map_blend = _Blend(
@@ -316,14 +333,14 @@ class ControlLoop:
         return arm.map
 
     def _admit(self, robot: str, map: Any) -> None:
-        import mapping
+        # Submodules, not the package: works even where `mapping` resolves as a namespace.
+        from mapping.errors import MappingError
+        from mapping.quality import quality
 
         cfg = self.config
         try:
-            q = mapping.quality(
-                map, cfg.workspace_lo_m, cfg.workspace_hi_m, spacing=cfg.quality_spacing_m
-            )
-        except mapping.MappingError as exc:
+            q = quality(map, cfg.workspace_lo_m, cfg.workspace_hi_m, spacing=cfg.quality_spacing_m)
+        except MappingError as exc:
             raise AdmissionError(f"map for {robot}: quality check failed: {exc}") from exc
         if q.min_det <= 0 or getattr(q, "folds", False):
             raise AdmissionError(
@@ -365,6 +382,9 @@ class ControlLoop:
         if self._thread is not None and self._thread.is_alive():
             return
         self._stop_event.clear()
+        if self.config.switch_interval_s is not None:
+            self._old_switch_interval = sys.getswitchinterval()
+            sys.setswitchinterval(min(self._old_switch_interval, self.config.switch_interval_s))
         self._thread = threading.Thread(target=self._run, name="replica-control-loop", daemon=True)
         self._thread.start()
 
@@ -377,11 +397,12 @@ class ControlLoop:
             if thread.is_alive():
                 raise SimError(f"loop: the thread did not stop within {timeout_s} s")
         self._thread = None
+        if self._old_switch_interval is not None:
+            sys.setswitchinterval(self._old_switch_interval)
+            self._old_switch_interval = None
         for robot in self._arms:
-            try:
+            with contextlib.suppress(BackendError):
                 self.backend.send_joint_velocities(robot, np.zeros(6))
-            except BackendError:
-                pass
 
     @property
     def running(self) -> bool:
@@ -395,7 +416,7 @@ class ControlLoop:
         if int(n) < 0:
             raise SimError(f"n: must be >= 0, got {n}")
         for _ in range(int(n)):
-            self._tick_timed(deadline_s=None)
+            self._tick_timed(deadline_s=None, dt_s=self.dt_s)
         return self._snapshot
 
     def snapshot(self) -> LoopSnapshot:
@@ -405,9 +426,15 @@ class ControlLoop:
     def _run(self) -> None:
         period = self.dt_s
         next_t = time.perf_counter()
+        prev_start: float | None = None
         while not self._stop_event.is_set():
             next_t += period
-            self._tick_timed(deadline_s=next_t)
+            start = time.perf_counter()
+            # The world does not wait for a late tick: advance the clock (and the twin) by the
+            # time that really passed, up to a few periods.
+            elapsed = period if prev_start is None else start - prev_start
+            prev_start = start
+            self._tick_timed(deadline_s=next_t, dt_s=min(max(elapsed, period), 4 * period))
             now = time.perf_counter()
             if now > next_t + period:
                 # Far behind (e.g. the process was descheduled): skip the lost slots rather
@@ -418,18 +445,18 @@ class ControlLoop:
             if delay > 0:
                 time.sleep(delay)
 
-    def _tick_timed(self, deadline_s: float | None) -> None:
+    def _tick_timed(self, deadline_s: float | None, dt_s: float | None = None) -> None:
         with self._stepping:
             start = time.perf_counter()
-            self._tick(start)
+            self._tick(start, self.dt_s if dt_s is None else dt_s)
             end = time.perf_counter()
             if deadline_s is not None and end > deadline_s:
                 self._deadline_misses += 1
             self._stats.add(start, end - start)
+            self._last_tick_s = end - start
 
     # ---------------------------------------------------------------- one tick
-    def _tick(self, wall_s: float) -> None:
-        dt = self.dt_s
+    def _tick(self, wall_s: float, dt: float) -> None:
         cfg = self.config
         with self._lock:
             estop = self._estop
@@ -446,7 +473,6 @@ class ControlLoop:
             for a in self._arms.values():
                 a.gripper_cmd = None
             listeners = list(self._listeners)
-        fault = self._fault
 
         # 1. state
         states = {}
@@ -457,7 +483,7 @@ class ControlLoop:
         except (BackendError, SimError) as exc:
             self._on_fault(f"backend: {exc}")
             self._publish(wall_s, states, {}, {}, 1.0, None, listeners)
-            self._advance()
+            self._advance(dt)
             return
         actual: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         for robot, arm in self._arms.items():
@@ -487,18 +513,20 @@ class ControlLoop:
             target_p, target_q = actual[self._primary]
             tracking, target_age = True, 0.0
         if tracking and target_age > cfg.watchdog_timeout_s:
-            if not self._watchdog_tripped:
-                self._watchdog_tripped = True
-                fault = (
-                    f"watchdog: no primary target for {target_age:.3f} s "
-                    f"(timeout {cfg.watchdog_timeout_s} s); arms stopped"
-                )
-                self._fault = fault
+            self._watchdog_tripped = True
+            with self._lock:
+                if self._fault is None:  # also after an engage() that cleared an older trip
+                    self._fault = (
+                        f"watchdog: no primary target for {target_age:.3f} s "
+                        f"(timeout {cfg.watchdog_timeout_s} s); arms stopped"
+                    )
             tracking = False
         elif tracking and self._watchdog_tripped:
             # Targets are back: resume from where the arms stopped, without a jump.
             self._watchdog_tripped = False
-            self._fault = fault = None
+            with self._lock:
+                if self._fault is not None and self._fault.startswith("watchdog"):
+                    self._fault = None
             engage_request = True
 
         if estop:
@@ -530,10 +558,10 @@ class ControlLoop:
                         R = arm.T_world_ws[:3, :3]
                         world_ff[robot] = (R @ ff[robot][0], R @ ff[robot][1])
                 result = self._ik.solve(world_t, world_ff if world_ff else None)
-            except Exception as exc:  # noqa: BLE001 - any failure must stop the arms, visibly
+            except Exception as exc:
                 self._on_fault(f"control: {type(exc).__name__}: {exc}")
                 self._publish(wall_s, states, actual, {}, 1.0, None, listeners)
-                self._advance()
+                self._advance(dt)
                 return
             speeds = {r: float(np.linalg.norm(v)) for r, v in result.tcp_velocity.items()}
             joint = {r: float(np.max(np.abs(v))) for r, v in result.velocities.items()}
@@ -560,12 +588,23 @@ class ControlLoop:
             self.backend.step(dt)
         except (BackendError, SimError) as exc:
             self._on_fault(f"backend: {exc}")
-        self._publish(wall_s, states, actual, targets, scale, limited_by, listeners, commands)
-        self._advance()
+        if not tracking and target_p is not None:
+            # Not driving the arms: still show where each target is (the operator may be
+            # repositioning), without blends or feed-forward.
+            for arm in self._arms.values():
+                arm.engage_blend = None
+            try:
+                targets, _ = self._targets(target_p, target_q, False)
+            except Exception:  # display only; the arms are not driven
+                targets = {}
+        self._publish(
+            wall_s, states, actual, targets, scale, limited_by, listeners, commands, tracking
+        )
+        self._advance(dt)
 
-    def _advance(self) -> None:
+    def _advance(self, dt: float) -> None:
         self._seq += 1
-        self._t = self._seq * self.dt_s
+        self._t += dt
 
     def _on_fault(self, message: str) -> None:
         with self._lock:
@@ -574,10 +613,8 @@ class ControlLoop:
             self._engage_request = False
         for robot, arm in self._arms.items():
             arm.last_cmd = np.zeros(6)
-            try:
+            with contextlib.suppress(BackendError):
                 self.backend.send_joint_velocities(robot, np.zeros(6))
-            except BackendError:
-                pass
 
     def _targets(
         self, p: np.ndarray, q: np.ndarray, feedforward: bool
@@ -632,21 +669,21 @@ class ControlLoop:
             robots[robot] = RobotSnapshot(
                 role=arm.role,
                 map_id=arm.map_id,
-                target_position=frozen_array(_NAN3),
-                target_wxyz=frozen_array(_NAN4),
-                actual_position=frozen_array(_NAN3),
-                actual_wxyz=frozen_array(_NAN4),
-                joint_positions=frozen_array(np.full(6, np.nan)),
+                target_position=None,
+                target_wxyz=None,
+                actual_position=None,
+                actual_wxyz=None,
+                joint_positions=None,
                 speed_mps=0.0,
                 limited=False,
-                tracking_error_m=float("nan"),
+                tracking_error_m=None,
             )
         return LoopSnapshot(
             engaged=False,
             estop=False,
             fault=None,
             rate_hz=0.0,
-            tick_p99_ms=float("nan"),
+            tick_p99_ms=0.0,
             deadline_misses=0,
             stamp_s=time.monotonic(),
             seq=0,
@@ -664,34 +701,31 @@ class ControlLoop:
         limited_by: str | None,
         listeners: list[Any],
         commands: Mapping[str, np.ndarray] | None = None,
+        tracking: bool = False,
     ) -> None:
         robots: dict[str, RobotSnapshot] = {}
-        prev = self._snapshot.robots
         for robot, arm in self._arms.items():
             st = states.get(robot)
-            if robot in targets:
-                tp, tq = targets[robot]
-            elif robot in prev and not self._engaged:
-                tp, tq = prev[robot].target_position, prev[robot].target_wxyz
-            else:
-                tp, tq = _NAN3, _NAN4
-            ap, aq = actual.get(robot, (_NAN3, _NAN4))
-            speed = float("nan")
+            target = targets.get(robot)
+            act = actual.get(robot)
+            speed = 0.0
             commanded = 0.0
-            if st is not None and robot in actual:
+            if st is not None and act is not None:
                 J = self._ik.tcp_linear_jacobian(robot)
                 speed = float(np.linalg.norm(J @ st.velocities))
                 if commands is not None and robot in commands:
                     commanded = float(np.linalg.norm(J @ commands[robot]))
-            err = float(np.linalg.norm(np.asarray(tp) - ap)) if robot in targets else float("nan")
+            err = None
+            if target is not None and act is not None:
+                err = float(np.linalg.norm(target[0] - act[0]))
             robots[robot] = RobotSnapshot(
                 role=arm.role,
                 map_id=arm.map_id,
-                target_position=frozen_array(tp),
-                target_wxyz=frozen_array(tq),
-                actual_position=frozen_array(ap),
-                actual_wxyz=frozen_array(aq),
-                joint_positions=frozen_array(st.positions if st is not None else np.full(6, np.nan)),
+                target_position=None if target is None else frozen_array(target[0]),
+                target_wxyz=None if target is None else frozen_array(target[1]),
+                actual_position=None if act is None else frozen_array(act[0]),
+                actual_wxyz=None if act is None else frozen_array(act[1]),
+                joint_positions=None if st is None else frozen_array(st.positions),
                 speed_mps=speed,
                 limited=scale < 1.0,
                 tracking_error_m=err,
@@ -699,6 +733,7 @@ class ControlLoop:
                 commanded_mps=commanded,
                 gripper=float(st.gripper) if st is not None else float("nan"),
                 map_blend=1.0 if arm.map_blend is None else arm.map_blend.weight(self._t)[0],
+                tracking=bool(tracking),
             )
         with self._lock:
             engaged, estop, fault = self._engaged, self._estop, self._fault
@@ -708,15 +743,16 @@ class ControlLoop:
             estop=estop,
             fault=fault,
             rate_hz=self._stats.rate_hz,
-            tick_p99_ms=self._stats.p99_ms,
+            tick_p99_ms=self._stats.p99_ms if self._stats.n else 0.0,
             deadline_misses=self._deadline_misses,
             stamp_s=time.monotonic(),
-            seq=self._seq,
+            seq=self._seq + 1,
             robots=robots,
             loop_time_s=self._t,
             speed_scale=scale,
             limited_by=limited_by,
-            tick_p50_ms=self._stats.p50_ms,
+            tick_p50_ms=self._stats.p50_ms if self._stats.n else 0.0,
+            last_tick_ms=self._last_tick_s * 1e3,
             running=self.running,
             feedforward=feedforward,
         )
@@ -724,7 +760,7 @@ class ControlLoop:
         for callback in listeners:
             try:
                 callback(snap)
-            except Exception:  # noqa: BLE001 - a bad listener must not stop the arms
+            except Exception:
                 with self._lock:
                     if callback in self._listeners:
                         self._listeners.remove(callback)

@@ -49,6 +49,9 @@ class LoopConfig:
     """Grid spacing of the admission check of a map over the workspace box [m]."""
     stats_window: int = 2000
     """Ticks over which rate and tick time percentiles are measured."""
+    switch_interval_s: float | None = 0.0005
+    """Python's thread switch interval while the loop's thread runs (`sys.setswitchinterval`;
+    the default 5 ms would let any busy thread delay a 2 ms tick); None leaves it alone."""
 
     def __post_init__(self) -> None:
         positive = (
@@ -79,6 +82,11 @@ class LoopConfig:
             raise SimError("loop config: kp / rate_hz must be <= 1 (the P step overshoots)")
         if self.hard_joint_speed_factor < 1:
             raise SimError("loop config: hard_joint_speed_factor must be >= 1")
+        si = self.switch_interval_s
+        if si is not None and (not isinstance(si, int | float) or not 0 < si <= 0.1):
+            raise SimError(
+                f"loop config: switch_interval_s must be in (0, 0.1] s or None, got {si!r}"
+            )
         if int(self.stats_window) < 10:
             raise SimError("loop config: stats_window must be >= 10 ticks")
         for name in ("workspace_lo_m", "workspace_hi_m"):

@@ -30,6 +30,7 @@ class MujocoBackend:
         self._lock = threading.Lock()
         self._closed = False
         self._seq = 0
+        self._pending_s = 0.0
         self._qadr: dict[str, np.ndarray] = {}
         self._dadr: dict[str, np.ndarray] = {}
         self._act: dict[str, np.ndarray] = {}
@@ -48,7 +49,9 @@ class MujocoBackend:
                     f"{arm.name}/gripper/finger_joint"
                 ).qposadr[0]
             except KeyError as exc:
-                raise BackendError(f"mujoco backend: the model lacks {exc} of arm {arm.name}") from exc
+                raise BackendError(
+                    f"mujoco backend: the model lacks {exc} of arm {arm.name}"
+                ) from exc
             self._cmd[arm.name] = np.zeros(len(arm.joint_names))
             self._grip_cmd[arm.name] = 0.0
         self.reset()
@@ -105,11 +108,15 @@ class MujocoBackend:
             self._grip_cmd[robot] = c
 
     def step(self, dt_s: float) -> None:
-        """Advance the physics by dt_s (a whole number of 2 ms MuJoCo steps, at least one)."""
+        """Advance the physics by dt_s, in whole MuJoCo steps (2 ms); the remainder carries
+        over to the next call, so simulated time follows the sum of the dt_s given."""
         if not np.isfinite(dt_s) or dt_s <= 0:
             raise BackendError(f"dt_s: must be a positive time, got {dt_s!r}")
-        n = max(1, round(dt_s / self.model.opt.timestep))
+        ts = self.model.opt.timestep
         with self._lock:
+            self._pending_s += dt_s
+            n = int(self._pending_s / ts + 1e-6)
+            self._pending_s -= n * ts
             if self._closed:
                 raise BackendError("mujoco backend: closed")
             for robot, act in self._act.items():
@@ -136,6 +143,7 @@ class MujocoBackend:
                 raise BackendError(f"keyframe: the model has no keyframe {keyframe!r}") from exc
             mujoco.mj_resetDataKeyframe(self.model, self.data, key)
             mujoco.mj_forward(self.model, self.data)
+            self._pending_s = 0.0
             for robot in self._cmd:
                 self._cmd[robot] = np.zeros_like(self._cmd[robot])
                 self._grip_cmd[robot] = 0.0

@@ -7,7 +7,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim.errors import TargetError
-from sim.poses import wxyz_to_mat
 
 # Flange of the UR sits this far behind the tcp along the tool axis [m] (gripper length).
 FLANGE_BEHIND_TCP_M = 0.15
@@ -47,7 +46,9 @@ class Workspace:
     reach_m: float
 
     def flange(self, p: np.ndarray, wxyz: np.ndarray) -> np.ndarray:
-        return p - FLANGE_BEHIND_TCP_M * wxyz_to_mat(wxyz)[:, 2]
+        w, x, y, z = (float(v) for v in wxyz)
+        tool_z = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
+        return p - FLANGE_BEHIND_TCP_M * tool_z
 
     def violation(self, p: np.ndarray, wxyz: np.ndarray) -> str | None:
         """Why the pose is not allowed, or None."""
@@ -58,7 +59,9 @@ class Workspace:
             )
         d = float(np.linalg.norm(self.flange(p, wxyz) - self.shoulder))
         if d > self.reach_m:
-            return f"position {np.round(p, 4).tolist()} is out of reach ({d:.3f} m > {self.reach_m} m)"
+            return (
+                f"position {np.round(p, 4).tolist()} is out of reach ({d:.3f} m > {self.reach_m} m)"
+            )
         return None
 
     def clamp(self, p: np.ndarray, wxyz: np.ndarray) -> np.ndarray:

@@ -94,9 +94,7 @@ def _urdf_spec(path: Path) -> tuple[mujoco.MjSpec, list[tuple[str, str, float]]]
         filename = re.sub(r"^package://[^/]+/", "", filename)
         mesh.set("filename", os.path.normpath(base_dir / filename))
     ext = ET.SubElement(root, "mujoco")
-    ET.SubElement(
-        ext, "compiler", discardvisual="false", fusestatic="false", strippath="false"
-    )
+    ET.SubElement(ext, "compiler", discardvisual="false", fusestatic="false", strippath="false")
     return mujoco.MjSpec.from_string(ET.tostring(root, encoding="unicode")), mimics
 
 
@@ -144,8 +142,9 @@ def _add_arm(spec: mujoco.MjSpec, cell: CellConfig, index: int) -> None:
     tool0 = ur.body("tool0")
     grip_frame = tool0.add_frame()
     grip_base = grip_frame.attach_body(gripper.body("base_link"), "gripper/", "")
-    grip_base.add_site(name="tcp", pos=[0.0, 0.0, TCP_OFFSET_M], size=[0.006, 0, 0], group=2,
-                       rgba=[1, 0.5, 0, 0.6])
+    grip_base.add_site(
+        name="tcp", pos=[0.0, 0.0, TCP_OFFSET_M], size=[0.006, 0, 0], group=2, rgba=[1, 0.5, 0, 0.6]
+    )
     frame = spec.worldbody.add_frame(
         pos=arm.T_world_base[:3, 3], quat=_mat_to_quat(arm.T_world_base[:3, :3])
     )
@@ -166,7 +165,7 @@ def _add_arm(spec: mujoco.MjSpec, cell: CellConfig, index: int) -> None:
         act.ctrlrange = [-np.pi, np.pi]
         act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
     gprefix = prefix + "gripper/"
-    for jname in ("finger_joint",) + tuple(m[0] for m in mimics):
+    for jname in ("finger_joint", *(m[0] for m in mimics)):
         spec.joint(gprefix + jname).damping = [0.05, 0.0, 0.0]
         spec.joint(gprefix + jname).armature = 0.001
     for follower, leader, multiplier in mimics:
@@ -235,17 +234,34 @@ def build_spec(cell: CellConfig) -> mujoco.MjSpec:
     spec.stat.extent = 1.5
 
     spec.add_texture(
-        name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D,
-        builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, rgb1=[0.3, 0.32, 0.35],
-        rgb2=[0.25, 0.27, 0.3], width=256, height=256,
+        name="grid",
+        type=mujoco.mjtTexture.mjTEXTURE_2D,
+        builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+        rgb1=[0.3, 0.32, 0.35],
+        rgb2=[0.25, 0.27, 0.3],
+        width=256,
+        height=256,
     )
-    spec.add_material(name="floor", texrepeat=[8, 8]).textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "grid"
+    spec.add_material(name="floor", texrepeat=[8, 8]).textures[
+        mujoco.mjtTextureRole.mjTEXROLE_RGB
+    ] = "grid"
     spec.add_material(name="table", rgba=[0.55, 0.45, 0.35, 1.0])
     world = spec.worldbody
-    world.add_light(name="sun", pos=[0.5, 0.6, 3.0], dir=[0, 0, -1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
-                    diffuse=[0.7, 0.7, 0.7])
-    world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.1],
-                   material="floor", contype=_ENV_CONTYPE, conaffinity=_ENV_CONAFFINITY)
+    world.add_light(
+        name="sun",
+        pos=[0.5, 0.6, 3.0],
+        dir=[0, 0, -1],
+        type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
+        diffuse=[0.7, 0.7, 0.7],
+    )
+    world.add_geom(
+        name="floor",
+        type=mujoco.mjtGeom.mjGEOM_PLANE,
+        size=[3, 3, 0.1],
+        material="floor",
+        contype=_ENV_CONTYPE,
+        conaffinity=_ENV_CONAFFINITY,
+    )
     # One table under every arm: spans all bases and keypoints, top at TABLE_TOP_Z_M.
     pts = []
     for arm in cell.arms:
@@ -256,15 +272,25 @@ def build_spec(cell: CellConfig) -> mujoco.MjSpec:
     lo = pts_a.min(axis=0)[:2] - 0.25
     hi = pts_a.max(axis=0)[:2] + 0.25
     half = np.append((hi - lo) / 2, TABLE_TOP_Z_M / 2)
-    world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=half,
-                   pos=[*(lo + hi) / 2, TABLE_TOP_Z_M / 2], material="table",
-                   contype=_ENV_CONTYPE, conaffinity=_ENV_CONAFFINITY)
+    world.add_geom(
+        name="table",
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=half,
+        pos=[*(lo + hi) / 2, TABLE_TOP_Z_M / 2],
+        material="table",
+        contype=_ENV_CONTYPE,
+        conaffinity=_ENV_CONAFFINITY,
+    )
     for i in range(len(cell.arms)):
         _add_arm(spec, cell, i)
     centre = np.append((lo + hi) / 2, TABLE_TOP_Z_M + 0.25)
     eye = centre + np.array([2.0, 0.0, 1.2])
-    world.add_camera(name="cell/overview", pos=eye,
-                     quat=_look_at_quat(eye, centre, np.array([0.0, 0, 1.0])), fovy=60.0)
+    world.add_camera(
+        name="cell/overview",
+        pos=eye,
+        quat=_look_at_quat(eye, centre, np.array([0.0, 0, 1.0])),
+        fovy=60.0,
+    )
     return spec
 
 

@@ -23,29 +23,32 @@ def frozen_array(a: np.ndarray) -> np.ndarray:
 class RobotSnapshot:
     """One arm at one tick.
 
-    target_position (3,) [m], target_wxyz (4,): the pose the arm is driven to (after map,
-    blending and clamping; NaN before any target). actual_position (3,), actual_wxyz (4,): the
-    measured tcp pose. joint_positions (6,) [rad]. speed_mps: measured tcp speed. limited: the
-    speed limiter scaled this tick's command. tracking_error_m: |target - actual| (NaN without a
-    target). fault: None, or why this arm's target was changed or refused. commanded_mps: tcp
-    speed of the command sent this tick. gripper: measured closure in [0, 1] (NaN if unknown).
+    target_position (3,) [m], target_wxyz (4,): the arm's target (after map, blending and
+    clamping; while disengaged, where the operator's target maps to), None before any target.
+    actual_position (3,), actual_wxyz (4,): the measured tcp pose (None if the state could not
+    be read). joint_positions (6,) [rad] or None. speed_mps: measured tcp speed. limited: the
+    speed limiter scaled this tick's command. tracking_error_m: |target - actual| [m] or None.
+    fault: None, or why this arm's target was changed (e.g. clamped to the box). commanded_mps:
+    tcp speed of the command sent this tick. gripper: measured closure in [0, 1] (NaN if
+    unknown). tracking: the arm is being driven to its target this tick.
     """
 
     role: str
     map_id: str | None
-    target_position: np.ndarray
-    target_wxyz: np.ndarray
-    actual_position: np.ndarray
-    actual_wxyz: np.ndarray
-    joint_positions: np.ndarray
+    target_position: np.ndarray | None
+    target_wxyz: np.ndarray | None
+    actual_position: np.ndarray | None
+    actual_wxyz: np.ndarray | None
+    joint_positions: np.ndarray | None
     speed_mps: float
     limited: bool
-    tracking_error_m: float
+    tracking_error_m: float | None
     fault: str | None = None
     commanded_mps: float = 0.0
     gripper: float = float("nan")
     map_blend: float = 1.0
     """Progress of a map switch (1: the active map alone)."""
+    tracking: bool = False
 
 
 @dataclass(frozen=True)
@@ -56,8 +59,10 @@ class LoopSnapshot:
     None or why the arms are stopped (watchdog, backend, e-stop). rate_hz: measured tick rate.
     tick_p99_ms: 99th percentile tick compute time over the stats window. deadline_misses:
     ticks that ended after their deadline since start. stamp_s: time.monotonic() of the tick.
-    seq: tick number. speed_scale: factor the limiter applied to every command this tick.
-    limited_by: None or which limit bound (e.g. "right_arm tcp speed 0.41 m/s > 0.25").
+    seq: ticks run so far (this one included). loop_time_s: the loop clock when this tick read
+    the arms' state (`(seq - 1) * dt`). speed_scale: factor the limiter applied to every
+    command this tick. limited_by: None or which limit bound (e.g. "right_arm tcp speed 0.41
+    m/s > 0.25 m/s").
     """
 
     engaged: bool
@@ -72,7 +77,9 @@ class LoopSnapshot:
     loop_time_s: float = 0.0
     speed_scale: float = 1.0
     limited_by: str | None = None
-    tick_p50_ms: float = float("nan")
+    tick_p50_ms: float = 0.0
+    last_tick_ms: float = 0.0
+    """Compute time of the previous tick [ms]."""
     running: bool = False
     feedforward: bool = True
 

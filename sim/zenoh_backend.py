@@ -26,6 +26,7 @@ from the header stamps instead.
 
 from __future__ import annotations
 
+import contextlib
 import struct
 import threading
 import time
@@ -160,6 +161,11 @@ class ZenohBackend:
     def config(self) -> ZenohConfig:
         return self._config
 
+    @property
+    def session(self) -> Any:
+        """The open `zenoh.Session` (for diagnostics such as `sim.robot_sim.query_stats`)."""
+        return self._session
+
     def joint_names(self, robot: str) -> tuple[str, ...]:
         return self._link(robot).names
 
@@ -211,16 +217,14 @@ class ZenohBackend:
         with self._lock:
             if self._closed:
                 return
-            stop = [lk for lk in self._links.values() if lk.fault is None and lk.state]
+            stop = [lk for lk in self._links.values() if lk.fault is None and lk.state is not None]
         for link in stop:
             self._put(link, link.publisher, encode_float64_array(np.zeros(len(link.names))), 0)
         with self._lock:
             self._closed = True
         for sub in self._subscribers:
-            try:
+            with contextlib.suppress(Exception):  # gone with the session; closing never fails
                 sub.undeclare()
-            except Exception:  # already gone with the session; closing must not fail
-                pass
         self._session.close()
 
     # --- fault extension ----------------------------------------------------------------------
@@ -336,13 +340,12 @@ class ZenohBackend:
     def _send_zero(self, link: _Link) -> None:
         if self._closed:
             return
-        try:
+        # Best effort: the far side's own watchdog stops the arm anyway.
+        with contextlib.suppress(Exception):
             link.publisher.put(
                 encode_float64_array(np.zeros(len(link.names))),
                 attachment=struct.pack(STAMP_FORMAT, 0, 0),
             )
-        except Exception:  # best effort: the far side's own watchdog stops the arm
-            pass
 
     def _on_state(self, link: _Link, sample: Any) -> None:
         now = time.monotonic()

@@ -47,11 +47,22 @@ class VisualGeom:
 
 
 @dataclass(frozen=True)
+class PlaneGeom:
+    """A plane geom, drawn as a grid: a filled floor covering the whole view costs a
+    software-rendered browser ~10x its frame rate. half_size_m: (2,) [m]."""
+
+    geom_id: int
+    name: str
+    half_size_m: tuple[float, float]
+
+
+@dataclass(frozen=True)
 class CellMeshes:
-    """Everything to draw: distinct assets and the geoms that use them."""
+    """Everything to draw: distinct assets, the geoms that use them, and the planes."""
 
     assets: dict[str, MeshAsset]
     geoms: tuple[VisualGeom, ...]
+    planes: tuple[PlaneGeom, ...] = ()
 
     @property
     def n_faces(self) -> int:
@@ -204,11 +215,23 @@ def cell_meshes(
     """The visible geoms of `model` (in `groups`, not fully transparent) and their assets."""
     assets: dict[str, MeshAsset] = {}
     geoms: list[VisualGeom] = []
+    planes: list[PlaneGeom] = []
     for gid in range(model.ngeom):
         rgba = np.asarray(model.geom_rgba[gid], dtype=float)
         if int(model.geom_group[gid]) not in groups or rgba[3] <= 0:
             continue
         gtype = int(model.geom_type[gid])
+        if gtype == mujoco.mjtGeom.mjGEOM_PLANE:
+            sx, sy = (float(v) for v in model.geom_size[gid][:2])
+            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, gid) or f"geom{gid}"
+            planes.append(
+                PlaneGeom(
+                    gid,
+                    name,
+                    (sx if sx > 0 else PLANE_HALF_EXTENT_M, sy if sy > 0 else PLANE_HALF_EXTENT_M),
+                )
+            )
+            continue
         mat = int(model.geom_matid[gid])
         if mat >= 0 and np.allclose(rgba, (0.5, 0.5, 0.5, 1.0)):
             # An untinted geom with a material takes the material's colour.
@@ -241,7 +264,7 @@ def cell_meshes(
         body = int(model.geom_bodyid[gid])
         name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, gid) or f"geom{gid}"
         geoms.append(VisualGeom(gid, name, key, static=_is_static(model, body)))
-    return CellMeshes(assets=assets, geoms=tuple(geoms))
+    return CellMeshes(assets=assets, geoms=tuple(geoms), planes=tuple(planes))
 
 
 _PRIMITIVES = {

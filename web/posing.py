@@ -79,6 +79,14 @@ class CellPoser:
             out[key] = AssetPoses(positions=pos, wxyz=wxyz)
         return out
 
+    def geom_pose(self, geom_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """World pose of one geom at the last `pose` call: position (3,), wxyz (4,)."""
+        pos = self._data.geom_xpos[geom_id].copy()
+        wxyz = Rotation.from_matrix(self._data.geom_xmat[geom_id].reshape(3, 3)).as_quat(
+            scalar_first=True
+        )
+        return pos, wxyz
+
 
 def transform_points(T_a_b: np.ndarray, p_b: np.ndarray) -> np.ndarray:
     """Points (3,) or (..., 3) from frame b into frame a."""

@@ -57,6 +57,9 @@ KEYPOINT_COLOURS: dict[str, tuple[int, int, int]] = {
 }
 """The paper's keypoint colours; keypoints whose name carries none get them in this order."""
 
+POSE_EPS = 1e-5
+"""Pose changes below this [m] / [quaternion units] are not sent to the browsers."""
+
 NUDGES: dict[str, tuple[float, float, float]] = {
     "-x": (-1, 0, 0),
     "+x": (1, 0, 0),
@@ -162,6 +165,7 @@ class OperatorUI:
         self._primary_frame: Any = None
         self._map_ids: dict[str, Any] = {}
         self._ui_target: tuple[np.ndarray, np.ndarray] | None = None
+        self._pushed: dict[str, Any] = {}
         self._T_world_ws = {arm.name: np.asarray(arm.T_world_workspace) for arm in cell.arms}
         self._T_ws_world = {name: invert(T) for name, T in self._T_world_ws.items()}
 
@@ -249,6 +253,8 @@ class OperatorUI:
         assert self._meshes is not None and self._poser is not None
         server.gui.configure_theme(control_width="large", dark_mode=False)
         server.scene.set_up_direction("+z")
+        # Shadows cost a software-rendered (headless, GPU-less) browser most of its frame.
+        server.scene.configure_default_lights(enabled=True, cast_shadow=False)
         centre = _cell_centre(self.cell, self._T_world_ws)
         server.initial_camera.look_at = tuple(centre)
         server.initial_camera.position = tuple(centre + np.array([1.5, -1.1, 0.75]))
@@ -269,6 +275,18 @@ class OperatorUI:
             )
             if all(g.static for g in self._meshes.geoms if g.asset == key):
                 self._static_posed.add(key)
+        for plane in self._meshes.planes:
+            pos, wxyz = self._poser.geom_pose(plane.geom_id)
+            hx, hy = plane.half_size_m
+            server.scene.add_grid(
+                f"/cell/planes/{_node_name(plane.name)}",
+                width=2 * hx,
+                height=2 * hy,
+                cell_size=0.25,
+                plane="xy",
+                position=pos,
+                wxyz=wxyz,
+            )
         for arm in self.cell.arms:
             T = self._T_world_ws[arm.name]
             for i, (name, point) in enumerate(arm.keypoints.items()):
@@ -748,8 +766,19 @@ class OperatorUI:
             for key, node in self._asset_nodes.items():
                 if key in self._static_posed:
                     continue
-                node.batched_positions = poses[key].positions
-                node.batched_wxyzs = poses[key].wxyz
+                pose = poses[key]
+                last = self._pushed.get(key)
+                # A resting twin still jitters by ~1e-9: re-sending it would make every
+                # browser re-render 30 times a second for nothing.
+                if (
+                    last is not None
+                    and np.max(np.abs(last.positions - pose.positions)) < POSE_EPS
+                    and np.max(np.abs(last.wxyz - pose.wxyz)) < POSE_EPS
+                ):
+                    continue
+                self._pushed[key] = pose
+                node.batched_positions = pose.positions
+                node.batched_wxyzs = pose.wxyz
             primary = snap.robots.get(self.cell.primary.name)
             T = self._T_world_ws[self.cell.primary.name]
             if primary is not None and _finite(primary.target_position):
@@ -777,7 +806,8 @@ class OperatorUI:
                     line.visible = False
                     continue
                 actual = transform_points(T, np.asarray(robot.actual_position, float))
-                line.points = np.stack([target, actual])[None].astype(np.float32)
+                # Rounded to 0.1 mm so a resting twin sends nothing.
+                line.points = np.round(np.stack([target, actual])[None], 4).astype(np.float32)
                 line.visible = True
 
     def _sync_gizmos(self, p: np.ndarray, q: np.ndarray) -> None:

@@ -133,6 +133,7 @@ def run(args: argparse.Namespace) -> int:
             lines.append("replica: API token from REPLICA_API_TOKEN")
         else:
             lines.append(f"replica: API token in {token_path(settings)}")
+        lines.append("replica: ready (Ctrl-C to stop)")
         print("\n".join(lines), flush=True)
 
     async def main() -> None:

@@ -121,8 +121,7 @@ def put_camera(name: CamName, body: CameraIn, svc: Svc, response: Response) -> C
     return CameraOut.of(rec)
 
 
-@router.delete("/{name}", status_code=204, operation_id="delete_camera",
-               responses=errors(404, 422))
+@router.delete("/{name}", status_code=204, operation_id="delete_camera", responses=errors(404, 422))
 def delete_camera(name: CamName, svc: Svc) -> Response:
     cs.delete_camera(svc.store, name)
     return Response(status_code=204)

@@ -10,6 +10,7 @@ stores nothing. Every bad input is a 422 naming the field; the keypoints are the
 from __future__ import annotations
 
 import json
+import threading
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, File, Form, Path, Query, Response, UploadFile
@@ -36,6 +37,9 @@ WsName = Annotated[str, Path(pattern=NAME_PATTERN, description="Workspace name."
 Svc = Annotated[Services, Depends(services)]
 Num = Annotated[float, Field(allow_inf_nan=False)]
 MAX_FRAMES = 32
+# Tagged twins for `twin_camera` captures, one per cell object (compiling one takes ~1 s).
+_TWINS: dict[int, tuple[Any, Any]] = {}
+_TWINS_LOCK = threading.Lock()
 
 
 # tag maps --------------------------------------------------------------------------------
@@ -107,8 +111,9 @@ def put_tag_map(name: WsName, body: TagMapIn, svc: Svc) -> TagMapOut:
     return TagMapOut.of(name, cs.put_tag_map(svc.store, name, tm))
 
 
-@router.delete("/{name}/tags", status_code=204, operation_id="delete_tag_map",
-               responses=errors(404, 422))
+@router.delete(
+    "/{name}/tags", status_code=204, operation_id="delete_tag_map", responses=errors(404, 422)
+)
 def delete_tag_map(name: WsName, svc: Svc) -> Response:
     cs.delete_tag_map(svc.store, name)
     return Response(status_code=204)
@@ -135,10 +140,12 @@ class CaptureOut(BaseModel):
     missing: list[str] = Field(description="Expected keypoints not captured.")
     unknown_ids: list[int] = Field(description="Detected tag ids not in the tag map.")
     n_frames: int
-    keypoints: list[dict[str, Any]] = Field(description="Per keypoint: detections, used, "
-                                            "rejections by reason, spread_m, sigma_m.")
-    tags: list[dict[str, Any]] = Field(description="Per tag: detections, used, rejections, "
-                                       "wxyz, reprojection_error_px.")
+    keypoints: list[dict[str, Any]] = Field(
+        description="Per keypoint: detections, used, rejections by reason, spread_m, sigma_m."
+    )
+    tags: list[dict[str, Any]] = Field(
+        description="Per tag: detections, used, rejections, wxyz, reprojection_error_px."
+    )
 
 
 def _json_form(raw: str, field: str) -> Any:
@@ -154,11 +161,13 @@ def _inline_camera(raw: str, width: int, height: int) -> CameraModel:
         raise InvalidInputError("camera_params: must be a JSON object", field="camera_params")
     extra = sorted(set(d) - {"K", "dist", "width", "height", "T_workspace_camera"})
     if extra:
-        raise InvalidInputError(f"camera_params.{extra[0]}: unknown field",
-                                field=f"camera_params.{extra[0]}")
+        raise InvalidInputError(
+            f"camera_params.{extra[0]}: unknown field", field=f"camera_params.{extra[0]}"
+        )
     if "K" not in d:
-        raise InvalidInputError("camera_params.K: required (3x3 intrinsics [px])",
-                                field="camera_params.K")
+        raise InvalidInputError(
+            "camera_params.K: required (3x3 intrinsics [px])", field="camera_params.K"
+        )
     if "T_workspace_camera" not in d:
         raise InvalidInputError(
             "camera_params.T_workspace_camera: required (4x4 camera pose in the workspace)",
@@ -166,7 +175,11 @@ def _inline_camera(raw: str, width: int, height: int) -> CameraModel:
         )
     try:
         return CameraModel.create(
-            "upload", d["K"], d.get("dist", []), d.get("width", width), d.get("height", height),
+            "upload",
+            d["K"],
+            d.get("dist", []),
+            d.get("width", width),
+            d.get("height", height),
             d["T_workspace_camera"],
         )
     except CaptureError as exc:
@@ -178,22 +191,55 @@ def _inline_camera(raw: str, width: int, height: int) -> CameraModel:
 
 def _images(image: list[UploadFile] | None, stream: str | None, n_frames: int) -> list[Any]:
     if image and stream:
-        raise InvalidInputError("image: give either image files or a stream, not both",
-                                field="image")
+        raise InvalidInputError(
+            "image: give either image files or a stream, not both", field="image"
+        )
     try:
         if stream:
             src: int | str = int(stream) if stream.strip().isdigit() else stream.strip()
             return read_frames(src, n_frames=n_frames, timeout_s=10.0)
         if not image:
-            raise InvalidInputError("image: required (one or more image files, or a stream)",
-                                    field="image")
+            raise InvalidInputError(
+                "image: required (one or more image files, or a stream)", field="image"
+            )
         if len(image) > MAX_FRAMES:
-            raise InvalidInputError(f"image: at most {MAX_FRAMES} frames per capture",
-                                    field="image")
+            raise InvalidInputError(
+                f"image: at most {MAX_FRAMES} frames per capture", field="image"
+            )
         out = []
         for i, f in enumerate(image):
             out.append(decode_image(f.file.read(), "image" if i == 0 else f"image[{i}]"))
         return out
+    except CaptureError as exc:
+        raise InvalidInputError(str(exc), field=exc.field) from None
+
+
+def _twin_frames(
+    svc: Services, robot: str, cameras: list[str], width: int, height: int
+) -> tuple[list[Frame], TagMap]:
+    """Render the twin's cameras with the arms where the loop has them (home without one)."""
+    from sim.capture import TwinCapture
+
+    # Keyed by the runtime's cell object (None: no loop, the paper's cell).
+    key = svc.runtime.cell
+    with _TWINS_LOCK:
+        entry = _TWINS.get(id(key))
+        if entry is None or entry[0] is not key:
+            from sim import paper_cell
+
+            entry = (key, TwinCapture(key if key is not None else paper_cell()))
+            _TWINS[id(key)] = entry
+    twin = entry[1]
+    joints = None
+    loop = svc.runtime.loop
+    if loop is not None:
+        snap = loop.snapshot()
+        joints = {
+            n: r.joint_positions for n, r in snap.robots.items() if r.joint_positions is not None
+        }
+    try:
+        frames = twin.frames(robot, cameras, width, height, joints)
+        return frames, twin.tag_map(robot)
     except CaptureError as exc:
         raise InvalidInputError(str(exc), field=exc.field) from None
 
@@ -213,13 +259,17 @@ def capture(
     ] = None,
     camera: Annotated[
         list[str] | None,
-        Form(description="Stored camera name: one for every image, or one per image in order "
-                         "(frames from several cameras are fused into one capture)."),
+        Form(
+            description="Stored camera name: one for every image, or one per image in order "
+            "(frames from several cameras are fused into one capture)."
+        ),
     ] = None,
     camera_params: Annotated[
         str | None,
-        Form(description='JSON {"K": 3x3, "dist": [...], "T_workspace_camera": 4x4, '
-                         '"width", "height"} (width/height default to the image size).'),
+        Form(
+            description='JSON {"K": 3x3, "dist": [...], "T_workspace_camera": 4x4, '
+            '"width", "height"} (width/height default to the image size).'
+        ),
     ] = None,
     tag_map: Annotated[
         str | None, Form(description="JSON tag map for this capture only (as PUT .../tags).")
@@ -228,10 +278,25 @@ def capture(
         str | None, Form(description="Camera device index or stream URL instead of images.")
     ] = None,
     n_frames: Annotated[int, Form(ge=1, le=MAX_FRAMES, description="Frames from a stream.")] = 5,
+    twin_camera: Annotated[
+        list[str] | None,
+        Form(
+            description="Instead of images: render these cameras of the MuJoCo twin (e.g. "
+            "`left_arm/overhead`), arms where the loop has them; the tag map "
+            "defaults to the twin's own tags for the workspace's robot."
+        ),
+    ] = None,
+    width: Annotated[int, Form(ge=16, le=4096, description="Twin render width [px].")] = 1280,
+    height: Annotated[int, Form(ge=16, le=4096, description="Twin render height [px].")] = 960,
     dry_run: Annotated[bool, Query(description="Report what would change; store nothing.")] = False,
 ) -> CaptureOut:
-    svc.workspaces.get(name)  # 404 before any work
-    if bool(camera) == (camera_params is not None):
+    ws = svc.workspaces.get(name)  # 404 before any work
+    if twin_camera and (image or stream or camera or camera_params):
+        raise InvalidInputError(
+            "twin_camera: renders the twin; give no image, stream, camera or camera_params",
+            field="twin_camera",
+        )
+    if not twin_camera and bool(camera) == (camera_params is not None):
         raise InvalidInputError(
             "camera: give exactly one of camera (a stored camera's name) or camera_params",
             field="camera",
@@ -243,9 +308,12 @@ def capture(
         except ValidationError as exc:
             first = exc.errors()[0]
             loc = ".".join(str(p) for p in first["loc"])
-            raise InvalidInputError(f"tag_map.{loc}: {first['msg']}",
-                                    field=f"tag_map.{loc}") from None
+            raise InvalidInputError(
+                f"tag_map.{loc}: {first['msg']}", field=f"tag_map.{loc}"
+            ) from None
         tm = _tag_map(body.tags, body.tag_size_m, body.offset_m)
+    elif twin_camera:
+        tm = None  # the twin's own tags, below
     else:
         tm = cs.get_tag_map(svc.store, name)
         if tm is None:
@@ -254,6 +322,12 @@ def capture(
                 " first, or pass tag_map)",
                 field="tag_map",
             )
+    if twin_camera:
+        frames, twin_tags = _twin_frames(svc, ws.robot, list(twin_camera), width, height)
+        tm = tm or twin_tags
+        images = [f.image for f in frames]
+        cams = [f.camera for f in frames]
+        return _run(svc, name, images, cams, tm, dry_run)
     cams: list[CameraModel] = []
     for cam_name in camera or ():
         rec = cs.get_camera(svc.store, cam_name)
@@ -275,6 +349,12 @@ def capture(
             f"camera: {len(cams)} cameras for {len(images)} images (give one, or one per image)",
             field="camera",
         )
+    return _run(svc, name, images, cams, tm, dry_run)
+
+
+def _run(
+    svc: Services, name: str, images: list[Any], cams: list[CameraModel], tm: TagMap, dry_run: bool
+) -> CaptureOut:
     try:
         frames = [Frame(img, c) for img, c in zip(images, cams, strict=True)]
         result = capture_keypoints(frames, tm, CaptureConfig())

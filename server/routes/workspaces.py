@@ -29,6 +29,7 @@ Svc = Annotated[Services, Depends(services)]
 class WorkspaceReplaceIn(BaseModel):
     model_config = ConfigDict(
         extra="forbid",
+        strict=True,
         json_schema_extra={
             "examples": [
                 {

@@ -27,7 +27,15 @@ from sim.capture.refine import refine_corners
 from sim.capture.sources import decode_image, read_frames
 from sim.capture.synthetic import PlacedTag, draw_tags, look_at, pinhole
 from sim.capture.tags import N_TAG_IDS, TAG_CELLS, TAG_FAMILY, TagMap, tag_dictionary, tag_image
-from sim.capture.twin import FACES, TwinRenderer, TwinTags, add_tags, ensure_gl_backend, twin_camera
+from sim.capture.twin import (
+    FACES,
+    TwinCapture,
+    TwinRenderer,
+    TwinTags,
+    add_tags,
+    ensure_gl_backend,
+    twin_camera,
+)
 
 __all__ = [
     "BEHIND_CAMERA",
@@ -53,6 +61,7 @@ __all__ = [
     "TagMap",
     "TagPose",
     "TagReport",
+    "TwinCapture",
     "TwinRenderer",
     "TwinTags",
     "add_tags",

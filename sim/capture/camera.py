@@ -77,8 +77,9 @@ class CameraModel:
         if fx <= 0 or fy <= 0:
             raise CaptureError("camera.K: focal lengths K[0][0], K[1][1] must be > 0", "camera.K")
         if not np.allclose(K_arr[2], [0.0, 0.0, 1.0]) or K_arr[1, 0] != 0:
-            raise CaptureError("camera.K: must be upper triangular with last row [0, 0, 1]",
-                               "camera.K")
+            raise CaptureError(
+                "camera.K: must be upper triangular with last row [0, 0, 1]", "camera.K"
+            )
         dist_arr = _array(dist, "camera.dist").reshape(-1)
         if dist_arr.size not in _DIST_LENGTHS:
             raise CaptureError(
@@ -89,11 +90,11 @@ class CameraModel:
             if isinstance(value, bool) or not isinstance(value, int | np.integer) or value <= 0:
                 raise CaptureError(f"{field}: must be a positive integer [px]", field)
         if not (0 < cx < width and 0 < cy < height):
-            raise CaptureError(
-                "camera.K: principal point must lie inside the image", "camera.K"
-            )
-        T = np.eye(4) if T_workspace_camera is None else validate_rigid(
-            T_workspace_camera, "camera.T_workspace_camera"
+            raise CaptureError("camera.K: principal point must lie inside the image", "camera.K")
+        T = (
+            np.eye(4)
+            if T_workspace_camera is None
+            else validate_rigid(T_workspace_camera, "camera.T_workspace_camera")
         )
         return CameraModel(name, K_arr, dist_arr, int(width), int(height), T)
 
@@ -106,7 +107,11 @@ class CameraModel:
         if missing:
             raise CaptureError(f"camera.{missing[0]}: required", f"camera.{missing[0]}")
         return CameraModel.create(
-            d["name"], d["K"], d.get("dist", ()), d["width"], d["height"],
+            d["name"],
+            d["K"],
+            d.get("dist", ()),
+            d["width"],
+            d["height"],
             d.get("T_workspace_camera"),
         )
 

@@ -50,8 +50,13 @@ class CaptureConfig:
     outlier_sigmas: float = 4.0
 
     def __post_init__(self) -> None:
-        for name in ("min_side_px", "max_view_angle_deg", "max_reprojection_px",
-                     "outlier_floor_m", "outlier_sigmas"):
+        for name in (
+            "min_side_px",
+            "max_view_angle_deg",
+            "max_reprojection_px",
+            "outlier_floor_m",
+            "outlier_sigmas",
+        ):
             value = getattr(self, name)
             if not isinstance(value, int | float) or not np.isfinite(value) or value <= 0:
                 raise CaptureError(f"{name}: must be a positive number, got {value!r}", name)
@@ -267,9 +272,16 @@ def capture_keypoints(
         for i in ids:
             rejections.update(tag_rejections[i])
         reports.append(
-            KeypointReport(name, ids, sum(counts[i] for i in ids),
-                           sum(len(tag_good[i]) for i in ids), dict(rejections), position,
-                           spread, sigma)
+            KeypointReport(
+                name,
+                ids,
+                sum(counts[i] for i in ids),
+                sum(len(tag_good[i]) for i in ids),
+                dict(rejections),
+                position,
+                spread,
+                sigma,
+            )
         )
     tags: list[TagReport] = []
     for tag_id, name in tag_map.keypoints.items():
@@ -281,9 +293,19 @@ def capture_keypoints(
             wxyz = -wxyz if wxyz[0] < 0 else wxyz
         seen = [p for p, _ in sightings[tag_id]]
         reproj = float(np.mean([p.reprojection_error_px for p in seen])) if seen else float("nan")
-        tags.append(TagReport(tag_id, name, counts[tag_id], len(good),
-                              dict(tag_rejections[tag_id]), wxyz, reproj))
+        tags.append(
+            TagReport(
+                tag_id, name, counts[tag_id], len(good), dict(tag_rejections[tag_id]), wxyz, reproj
+            )
+        )
     missing = tuple(n for n in tag_map.keypoint_names if n not in keypoints)
     all_poses = tuple(p for views in sightings.values() for p, _ in views)
-    return CaptureResult(keypoints, tuple(reports), tuple(tags), missing,
-                         tuple(sorted(unknown)), len(frames), all_poses)
+    return CaptureResult(
+        keypoints,
+        tuple(reports),
+        tuple(tags),
+        missing,
+        tuple(sorted(unknown)),
+        len(frames),
+        all_poses,
+    )

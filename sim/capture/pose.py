@@ -40,9 +40,7 @@ def estimate_tag_pose(detection: TagDetection, camera: CameraModel, tag_size_m: 
 
     obj = tag_object_points(tag_size_m)
     img = detection.corners_px.reshape(4, 1, 2).astype(np.float64)
-    ok, rvec, tvec = cv2.solvePnP(
-        obj, img, camera.K, camera.dist, flags=cv2.SOLVEPNP_IPPE_SQUARE
-    )
+    ok, rvec, tvec = cv2.solvePnP(obj, img, camera.K, camera.dist, flags=cv2.SOLVEPNP_IPPE_SQUARE)
     R, _ = cv2.Rodrigues(rvec)
     T_camera_tag = np.eye(4)
     T_camera_tag[:3, :3] = R

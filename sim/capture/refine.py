@@ -56,33 +56,35 @@ def refine_corners(gray: np.ndarray, corners_px: np.ndarray) -> np.ndarray:
     roi = gray[y0:y1, x0:x1].astype(np.float32)
     origin = np.array([x0, y0], dtype=float)
     ts = np.linspace(0.12, 0.88, n_samples)
+    a = c
+    b = np.roll(c, -1, axis=0)
+    d = (b - a) / np.maximum(np.linalg.norm(b - a, axis=1, keepdims=True), 1e-9)
+    normal = np.column_stack([d[:, 1], -d[:, 0]])
+    outward = np.sign(np.sum(normal * (a - centre), axis=1, keepdims=True))
+    normal = normal * np.where(outward == 0, 1.0, outward)
+    # (4 edges, samples, 2) points on the edges, then (4, samples, offsets, 2) profiles:
+    # one remap call for the whole tag.
+    base = a[:, None, :] + ts[None, :, None] * (b - a)[:, None, :]
+    pts = base[:, :, None, :] + offsets[None, None, :, None] * normal[:, None, None, :]
+    flat = (pts - origin).reshape(-1, len(offsets), 2).astype(np.float32)
+    prof = (
+        cv2.remap(
+            roi, flat[..., 0], flat[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
+        .astype(float)
+        .reshape(4, n_samples, len(offsets))
+    )
+    grad = np.clip(np.diff(prof, axis=2), 0.0, None)
+    mid = 0.5 * (offsets[1:] + offsets[:-1])
+    strength = grad.sum(axis=2)
     lines = []
     for i in range(4):
-        a, b = c[i], c[(i + 1) % 4]
-        d = (b - a) / max(np.linalg.norm(b - a), 1e-9)
-        normal = np.array([d[1], -d[0]])
-        if normal @ (a - centre) < 0:
-            normal = -normal
-        base = a + ts[:, None] * (b - a)
-        pts = base[:, None, :] + offsets[None, :, None] * normal
-        prof = cv2.remap(
-            roi,
-            (pts[..., 0] - origin[0]).astype(np.float32),
-            (pts[..., 1] - origin[1]).astype(np.float32),
-            cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_REPLICATE,
-        ).astype(float)
-        grad = np.clip(np.diff(prof, axis=1), 0.0, None)
-        mid = 0.5 * (offsets[1:] + offsets[:-1])
-        strength = grad.sum(1)
-        ok = strength > 1e-6
+        ok = strength[i] > 1e-6
         if ok.sum() < 3:
             return c
-        s = (grad[ok] * mid).sum(1) / strength[ok]
-        lines.append(_fit_line(base[ok] + s[:, None] * normal, strength[ok]))
-    refined = np.array(
-        [_intersect(*lines[(i - 1) % 4], *lines[i]) for i in range(4)]
-    )
+        shift = (grad[i, ok] * mid).sum(axis=1) / strength[i, ok]
+        lines.append(_fit_line(base[i, ok] + shift[:, None] * normal[i], strength[i, ok]))
+    refined = np.array([_intersect(*lines[(i - 1) % 4], *lines[i]) for i in range(4)])
     if not np.all(np.isfinite(refined)) or np.abs(refined - c).max() > _MAX_SHIFT_PX:
         return c
     return refined

@@ -43,15 +43,17 @@ def draw_tags(
         tex = tag_image(tag.tag_id, cell_px=cell_px, margin_cells=1).astype(np.float32)
         n = tex.shape[0]
         half = tag.tag_size_m / 2.0 * (TAG_CELLS + 2) / TAG_CELLS
-        corners_tag = np.array([[-half, half, 0, 1], [half, half, 0, 1],
-                                [half, -half, 0, 1], [-half, -half, 0, 1]])
+        corners_tag = np.array(
+            [[-half, half, 0, 1], [half, half, 0, 1], [half, -half, 0, 1], [-half, -half, 0, 1]]
+        )
         pc = (T_cam_ws @ tag.T_workspace_tag @ corners_tag.T).T[:, :3]
         if np.any(pc[:, 2] <= 0):
             continue
         uv = pc @ camera.K.T
         dst = (uv[:, :2] / uv[:, 2:3]).astype(np.float32)
-        src = np.array([[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]],
-                       dtype=np.float32)
+        src = np.array(
+            [[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]], dtype=np.float32
+        )
         H = cv2.getPerspectiveTransform(src, dst)
         size = (camera.width, camera.height)
         warped = cv2.warpPerspective(tex, H, size, flags=cv2.INTER_AREA)
@@ -64,8 +66,9 @@ def draw_tags(
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 
-def look_at(eye: Sequence[float], target: Sequence[float], up: Sequence[float] = (0, 0, 1)
-            ) -> np.ndarray:
+def look_at(
+    eye: Sequence[float], target: Sequence[float], up: Sequence[float] = (0, 0, 1)
+) -> np.ndarray:
     """(4, 4) T_workspace_camera of an OpenCV camera at `eye` looking at `target`."""
     eye_a, target_a = np.asarray(eye, float), np.asarray(target, float)
     z = target_a - eye_a
@@ -81,8 +84,9 @@ def look_at(eye: Sequence[float], target: Sequence[float], up: Sequence[float] =
     return T
 
 
-def pinhole(name: str, width: int, height: int, fovy_deg: float, T_workspace_camera: np.ndarray
-            ) -> CameraModel:
+def pinhole(
+    name: str, width: int, height: int, fovy_deg: float, T_workspace_camera: np.ndarray
+) -> CameraModel:
     """A distortion-free camera with square pixels and the given vertical field of view."""
     f = (height / 2.0) / np.tan(np.radians(fovy_deg) / 2.0)
     K = np.array([[f, 0, (width - 1) / 2.0], [0, f, (height - 1) / 2.0], [0, 0, 1]])

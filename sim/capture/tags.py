@@ -86,8 +86,9 @@ class TagMap:
         try:
             size = float(tag_size_m)
         except (TypeError, ValueError) as exc:
-            raise CaptureError("tag_map.tag_size_m: must be a number [m]",
-                               "tag_map.tag_size_m") from exc
+            raise CaptureError(
+                "tag_map.tag_size_m: must be a number [m]", "tag_map.tag_size_m"
+            ) from exc
         if not np.isfinite(size) or not 0.001 <= size <= 2.0:
             raise CaptureError(
                 f"tag_map.tag_size_m: must be in [0.001, 2] m, got {tag_size_m}",
@@ -95,8 +96,7 @@ class TagMap:
             )
         offset = np.zeros(3) if offset_m is None else np.asarray(offset_m, dtype=float)
         if offset.shape != (3,) or not np.all(np.isfinite(offset)):
-            raise CaptureError("tag_map.offset_m: must be 3 finite numbers [m]",
-                               "tag_map.offset_m")
+            raise CaptureError("tag_map.offset_m: must be 3 finite numbers [m]", "tag_map.offset_m")
         return TagMap(dict(sorted(clean.items())), size, offset)
 
     @staticmethod

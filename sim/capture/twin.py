@@ -9,6 +9,7 @@ textured with a 36h11 tag generated at run time (white margin of half a cell, bl
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -95,8 +96,11 @@ def add_tags(
                 )
                 name = f"{arm.name}/{key}_tag{tag_id}"
                 tex = spec.add_texture(
-                    name=name, type=mujoco.mjtTexture.mjTEXTURE_2D,
-                    width=rgb.shape[1], height=rgb.shape[0], nchannel=3,
+                    name=name,
+                    type=mujoco.mjtTexture.mjTEXTURE_2D,
+                    width=rgb.shape[1],
+                    height=rgb.shape[0],
+                    nchannel=3,
                 )
                 tex.data = np.ascontiguousarray(rgb).tobytes()
                 mat = spec.add_material(name=name, specular=0.0, shininess=0.0, emission=0.4)
@@ -104,9 +108,16 @@ def add_tags(
                 # Slightly off the face so the block's own face cannot z-fight it.
                 pos = np.asarray(block.pos, float) + (h + 2e-4) * np.asarray(normal, float)
                 body.add_geom(
-                    name=name, type=mujoco.mjtGeom.mjGEOM_PLANE, size=[h, h, 0.001],
-                    pos=pos, quat=_face_quat(normal, up), material=name,
-                    contype=0, conaffinity=0, group=0, rgba=[1, 1, 1, 1],
+                    name=name,
+                    type=mujoco.mjtGeom.mjGEOM_PLANE,
+                    size=[h, h, 0.001],
+                    pos=pos,
+                    quat=_face_quat(normal, up),
+                    material=name,
+                    contype=0,
+                    conaffinity=0,
+                    group=0,
+                    rgba=[1, 1, 1, 1],
                 )
                 ids[tag_id] = key
                 geoms[tag_id] = name
@@ -118,7 +129,11 @@ def add_tags(
 
 
 def twin_camera(
-    model: Any, data: Any, camera: str, width: int, height: int,
+    model: Any,
+    data: Any,
+    camera: str,
+    width: int,
+    height: int,
     T_world_workspace: np.ndarray | None = None,
 ) -> CameraModel:
     """The exact pinhole model of MuJoCo camera `camera` at `width` x `height`.
@@ -133,8 +148,7 @@ def twin_camera(
     if cid < 0:
         raise CaptureError(f"camera: the twin has no camera {camera!r}", "camera")
     if np.any(model.cam_sensorsize[cid] > 0):
-        raise CaptureError(f"camera: {camera!r} uses sensorsize intrinsics (unsupported)",
-                           "camera")
+        raise CaptureError(f"camera: {camera!r} uses sensorsize intrinsics (unsupported)", "camera")
     f = (height / 2.0) / np.tan(np.radians(model.cam_fovy[cid]) / 2.0)
     K = np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
     T_world_cam = np.eye(4)
@@ -145,8 +159,35 @@ def twin_camera(
 
 
 def ensure_gl_backend() -> str:
-    """Pick an offscreen GL backend if the caller has not: EGL, else OSMesa."""
-    return os.environ.setdefault("MUJOCO_GL", "egl")
+    """Pick an offscreen GL backend if the caller has not: EGL if its library is there,
+    else OSMesa. MuJoCo reads MUJOCO_GL when first imported, so this only helps before that
+    (programs set it first thing; see docs/capture.md)."""
+    import ctypes.util
+
+    default = "egl" if ctypes.util.find_library("EGL") else "osmesa"
+    return os.environ.setdefault("MUJOCO_GL", default)
+
+
+def _offscreen_context() -> None:
+    """Make MuJoCo's renderer use an offscreen GL context when it picked GLFW without a display.
+
+    MuJoCo chooses its GL backend from MUJOCO_GL once, when first imported; a process that
+    imported it before setting MUJOCO_GL (a test run importing other modules first, say)
+    would get GLFW, which cannot open a context without a display. The renderer looks the
+    context class up at construction, so pointing it at EGL (else OSMesa) then is enough.
+    """
+    from mujoco.rendering.classic import gl_context
+
+    current = getattr(gl_context, "GLContext", None)
+    if current is None or os.environ.get("DISPLAY"):
+        return
+    if not str(getattr(current, "__module__", "")).startswith("mujoco.glfw"):
+        return
+    try:
+        from mujoco.egl import GLContext
+    except (ImportError, RuntimeError, OSError):
+        from mujoco.osmesa import GLContext
+    gl_context.GLContext = GLContext
 
 
 class TwinRenderer:
@@ -157,6 +198,7 @@ class TwinRenderer:
         import mujoco
 
         ensure_gl_backend()
+        _offscreen_context()
         if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
             model.vis.global_.offwidth = max(width, model.vis.global_.offwidth)
             model.vis.global_.offheight = max(height, model.vis.global_.offheight)
@@ -178,8 +220,7 @@ class TwinRenderer:
         flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
         return self._renderer.render().copy()
 
-    def frame(self, data: Any, camera: str, T_world_workspace: np.ndarray | None = None
-              ) -> Frame:
+    def frame(self, data: Any, camera: str, T_world_workspace: np.ndarray | None = None) -> Frame:
         """A render of `camera` with its exact camera model in the workspace frame."""
         return Frame(
             self.render(data, camera),
@@ -194,3 +235,74 @@ class TwinRenderer:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class TwinCapture:
+    """A tagged twin of `cell`, compiled once, rendered on demand (thread-safe).
+
+    `frames(arm, cameras, ...)` renders the named scene cameras with every arm at the given
+    joint positions (home when not given), each with its exact camera model in `arm`'s
+    workspace frame; `tag_map(arm)` is the map of the tags on that arm's blocks.
+    """
+
+    def __init__(self, cell: Any) -> None:
+        import mujoco
+
+        from sim.scene import build_model, build_spec
+
+        spec = build_spec(cell)
+        self.cell = cell
+        self.tags = add_tags(spec, cell)
+        self.model = build_model(cell, spec)
+        self._data = mujoco.MjData(self.model)
+        self._home = self.model.key("home").id
+        self._lock = threading.Lock()
+        self.cameras = tuple(self.model.camera(i).name for i in range(self.model.ncam))
+
+    def tag_map(self, arm: str) -> TagMap:
+        if arm not in self.tags.tag_maps:
+            raise CaptureError(f"robot: the twin has no tagged blocks for arm {arm!r}", "robot")
+        return self.tags.tag_maps[arm]
+
+    def frames(
+        self,
+        arm: str,
+        cameras: Sequence[str],
+        width: int = 1280,
+        height: int = 960,
+        joint_positions: Mapping[str, Sequence[float]] | None = None,
+    ) -> list[Frame]:
+        import mujoco
+
+        names = [a.name for a in self.cell.arms]
+        if arm not in names:
+            raise CaptureError(f"robot: the twin has no arm {arm!r} (it has {names})", "robot")
+        unknown = [c for c in cameras if c not in self.cameras]
+        if unknown or not cameras:
+            raise CaptureError(
+                f"twin_camera: unknown camera {unknown[0] if unknown else None!r}; the twin "
+                f"has {list(self.cameras)}",
+                "twin_camera",
+            )
+        for label, v in (("width", width), ("height", height)):
+            if not 16 <= int(v) <= 4096:
+                raise CaptureError(f"{label}: must be in 16..4096 px, got {v}", label)
+        T_world_ws = self.cell.arm(arm).T_world_workspace
+        with self._lock:
+            data = self._data
+            mujoco.mj_resetDataKeyframe(self.model, data, self._home)
+            for a in self.cell.arms:
+                q = (joint_positions or {}).get(a.name)
+                if q is None:
+                    continue
+                q = np.asarray(q, dtype=float)
+                if q.shape != (len(a.joint_names),) or not np.all(np.isfinite(q)):
+                    raise CaptureError(
+                        f"joint_positions.{a.name}: need {len(a.joint_names)} finite numbers",
+                        "joint_positions",
+                    )
+                for jname, value in zip(a.joint_names, q, strict=True):
+                    data.qpos[self.model.joint(f"{a.name}/{jname}").qposadr[0]] = value
+            mujoco.mj_forward(self.model, data)
+            with TwinRenderer(self.model, int(width), int(height)) as r:
+                return [r.frame(data, c, T_world_ws) for c in cameras]

@@ -146,8 +146,9 @@ class LiveServer:
             m = re.search(r"REST (http://\S+)/api/v1", line)
             if m:
                 self.url = m.group(1)
+            if line.startswith("replica: ready"):
                 break
-        if not self.url:
+        if not self.url or not self.output[-1].startswith("replica: ready"):
             self.stop()
             raise AssertionError("replica serve did not start:\n" + "".join(self.output))
         # Keep reading so the pipe never fills up and blocks the server.
@@ -180,7 +181,7 @@ class LiveServer:
 
 @pytest.fixture
 def live_server(tmp_path: Path) -> Iterator[LiveServer]:
-    server = LiveServer(tmp_path / "data").start()
+    server = LiveServer(tmp_path / "data", "--no-demo").start()
     try:
         yield server
     finally:

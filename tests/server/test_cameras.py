@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from server.app import create_app
 from server.settings import load_settings
 
@@ -68,7 +69,9 @@ def test_crud_round_trip(client):
 
 
 def test_flat_intrinsics_are_accepted(client):
-    r = client.put("/api/v1/cameras/flat", json=_body(K=sum(K, [])), headers=AUTH)
+    r = client.put(
+        "/api/v1/cameras/flat", json=_body(K=[v for row in K for v in row]), headers=AUTH
+    )
     assert r.status_code == 201 and r.json()["K"] == K
 
 

@@ -335,3 +335,19 @@ def test_all_sightings_rejected_is_422_with_reasons(client):
     assert err["field"] == "image"
     assert "no usable tag (red: too_oblique x1)" in err["message"]
     assert _keypoints(client) == before
+
+
+def test_stream_source_and_camera_count(client, tmp_path):
+    frame = cv2.imdecode(np.frombuffer(_image(), np.uint8), cv2.IMREAD_COLOR)
+    path = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (W, H))
+    assert writer.isOpened()
+    for _ in range(3):
+        writer.write(frame)
+    writer.release()
+    r = _capture(client, None, {"camera": "top", "stream": str(path), "n_frames": "2"})
+    assert r.status_code == 200, r.text
+    assert r.json()["n_frames"] == 2 and r.json()["missing"] == []
+    files = [("image", ("a.png", _image(), "image/png"))] * 3
+    r = _capture(client, files, {"camera": ["top", "top"]})
+    assert r.status_code == 422 and "2 cameras for 3 images" in r.json()["error"]["message"]

@@ -3,6 +3,7 @@
 import asyncio
 import json
 import re
+import signal
 import time
 
 import httpx
@@ -26,7 +27,8 @@ def test_serve_prints_urls_and_answers(live_server):
 
 def test_sigterm_shuts_down_gracefully(tmp_path):
     server = LiveServer(tmp_path / "d", "--no-demo").start()
-    assert server.stop() == 0
+    # uvicorn re-raises the signal after a clean shutdown, so the exit status says SIGTERM.
+    assert server.stop() in (0, -signal.SIGTERM)
     assert "Application shutdown complete" in "".join(server.output)
 
 
@@ -62,7 +64,10 @@ def test_stream_sends_state_at_30_hz_or_more(live_server):
                 n += 1
             return first, n / (time.monotonic() - t0)
 
-    first, rate_hz = asyncio.run(run())
+    try:
+        first, rate_hz = asyncio.run(run())
+    except websockets.exceptions.InvalidStatus as exc:
+        raise AssertionError(f"{exc}: {''.join(live_server.output[-30:])}") from exc
     assert first["type"] == "state"
     for key in ("engaged", "estop", "fault", "loop", "robots"):
         assert key in first

@@ -24,7 +24,9 @@ class AffineTestMap(Map):
             converged=True,
             fit_s=0.0,
         )
-        super().__init__(method="affine_test", src=np.zeros((0, 3)), dst=np.zeros((0, 3)), report=report)
+        super().__init__(
+            method="affine_test", src=np.zeros((0, 3)), dst=np.zeros((0, 3)), report=report
+        )
         self.A = np.asarray(A, dtype=float)
         self.b = np.asarray(b, dtype=float)
 

@@ -43,8 +43,12 @@ def _pose(xyz, yaw=0.0, tilt=0.0):
 
 
 def _scene(rng, n=4, size=0.04):
-    tags = [PlacedTag(i, _pose([0.45 + 0.1 * i, 0.25 + 0.1 * rng.random(), 0.05],
-                               rng.uniform(-3, 3)), size) for i in range(n)]
+    tags = [
+        PlacedTag(
+            i, _pose([0.45 + 0.1 * i, 0.25 + 0.1 * rng.random(), 0.05], rng.uniform(-3, 3)), size
+        )
+        for i in range(n)
+    ]
     return tags, TagMap.create({i: f"k{i}" for i in range(n)}, size)
 
 
@@ -173,7 +177,7 @@ def test_fusion_rejects_a_gross_outlier_and_triangulates():
             # Depth error along the ray (the weak direction of a single view).
             p = truth + ray * rng.normal(0, 0.01) + rng.normal(0, 0.0002, 3)
             obs.append(observation(p, c, 800.0, 25.0, 0.3))
-    obs.append(observation(truth + [0.05, 0.0, 0.0], cams[0], 800.0, 25.0, 0.3))
+    obs.append(observation(truth + np.array([0.05, 0.0, 0.0]), cams[0], 800.0, 25.0, 0.3))
     fused = fuse_observations(obs)
     assert not fused.inliers[-1] and fused.inliers[:-1].all()
     assert np.linalg.norm(fused.position - truth) < 0.0015
@@ -224,8 +228,14 @@ def test_half_resolution_image_uses_scaled_intrinsics():
     ],
 )
 def test_camera_validation_names_the_field(kwargs, field):
-    args = {"name": "c", "K": [[5, 0, 10], [0, 5, 10], [0, 0, 1]], "dist": (), "width": 20,
-            "height": 20, "T_workspace_camera": np.eye(4)}
+    args = {
+        "name": "c",
+        "K": [[5, 0, 10], [0, 5, 10], [0, 0, 1]],
+        "dist": (),
+        "width": 20,
+        "height": 20,
+        "T_workspace_camera": np.eye(4),
+    }
     args.update(kwargs)
     with pytest.raises(CaptureError) as exc:
         CameraModel.create(**args)
@@ -234,12 +244,18 @@ def test_camera_validation_names_the_field(kwargs, field):
 
 
 def test_camera_round_trip_and_flat_intrinsics():
-    cam = CameraModel.create("c", [5, 0, 10, 0, 5, 10, 0, 0, 1], [0.1, 0, 0, 0, 0], 20, 20,
-                             look_at([0, 0, 1], [0.1, 0, 0]))
+    cam = CameraModel.create(
+        "c",
+        [5, 0, 10, 0, 5, 10, 0, 0, 1],
+        [0.1, 0, 0, 0, 0],
+        20,
+        20,
+        look_at([0, 0, 1], [0.1, 0, 0]),
+    )
     again = CameraModel.from_dict(cam.to_dict())
     assert again.K.shape == (3, 3)
     np.testing.assert_allclose(again.T_workspace_camera, cam.T_workspace_camera)
-    with pytest.raises(CaptureError, match="camera.K"):
+    with pytest.raises(CaptureError, match=r"camera\.K"):
         CameraModel.from_dict({"name": "c", "width": 1, "height": 1})
 
 

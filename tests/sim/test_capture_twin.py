@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import ctypes.util
 import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+# Before MuJoCo is imported (it reads MUJOCO_GL then): EGL, else OSMesa; never override.
+os.environ.setdefault("MUJOCO_GL", "egl" if ctypes.util.find_library("EGL") else "osmesa")
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import mujoco
+import numpy as np
+import pytest
 
-from sim.capture import (  # noqa: E402
+from sim.capture import (
     Frame,
     TwinRenderer,
     add_tags,
@@ -18,8 +20,8 @@ from sim.capture import (  # noqa: E402
     detect_tags,
     twin_camera,
 )
-from sim.config import paper_cell  # noqa: E402
-from sim.scene import build_model, build_spec  # noqa: E402
+from sim.config import paper_cell
+from sim.scene import build_model, build_spec
 
 W, H = 1280, 960
 
@@ -106,8 +108,11 @@ def test_twin_camera_projects_blocks_onto_their_detected_tags(twin):
     arm = cell.arms[0]
     cam = twin_camera(model, data, f"{arm.name}/overhead", W, H, arm.T_world_workspace)
     dets = {d.tag_id: d for d in detect_tags(images[cam.name])}
-    top_ids = [i for i, n in tags.tag_maps[arm.name].keypoints.items()
-               if tags.geoms[i].endswith(f"_tag{i}") and (i - min(tags.geoms)) % 5 == 0]
+    top_ids = [
+        i
+        for i, n in tags.tag_maps[arm.name].keypoints.items()
+        if tags.geoms[i].endswith(f"_tag{i}") and (i - min(tags.geoms)) % 5 == 0
+    ]
     seen = [i for i in top_ids if i in dets]
     assert seen
     for i in seen:

@@ -140,7 +140,7 @@ def open_tab(browser: Any, stack: Stack) -> Iterator[Callable[[], Any]]:
 
     def open_one() -> Any:
         before = set(stack.ui.server.get_clients())
-        context = browser.new_context(viewport={"width": 1280, "height": 800})
+        context = browser.new_context(viewport={"width": 1100, "height": 720})
         contexts.append(context)
         page = context.new_page()
         page.set_default_timeout(30_000)

@@ -66,7 +66,7 @@ def test_page_loads_and_shows_the_cell(stack, open_tab):
     # The scene: the arms' grey meshes and the keypoints' colours on screen.
     def cell_drawn() -> bool:
         shot = np.asarray(_png(page.screenshot()))
-        scene = shot[:, :860, :3].astype(int)  # left of the control panel
+        scene = shot[:, :680, :3].astype(int)  # left of the control panel
         grey = np.all(np.abs(scene - scene.mean(axis=-1, keepdims=True)) < 6, axis=-1)
         arm = grey & (scene.mean(axis=-1) > 90) & (scene.mean(axis=-1) < 235)
         red = (scene[..., 0] > 150) & (scene[..., 1] < 90) & (scene[..., 2] < 90)
@@ -90,14 +90,13 @@ def test_dragging_the_gizmo_moves_the_follower_target_to_the_mapped_pose(stack, 
     _take_control_and_engage(stack, page)
     before = stack.operator_target().copy()
     direction = drag_along_axis(page, _client(stack, page), gizmo, axis=0, distance_m=0.08)
-    moved = wait_for(
-        lambda: (t := stack.operator_target()) is not None
-        and np.linalg.norm(t - before) > 0.02
-        and t,
+    wait_for(
+        lambda: np.linalg.norm(stack.operator_target() - before) > 0.02,
         10,
         "the primary target to move",
     )
-    step = np.asarray(moved) - before
+    page.wait_for_timeout(300)  # the drag's last updates
+    step = stack.operator_target() - before
     # The drag moved the target along the dragged axis (the primary workspace is the world).
     assert np.dot(step, direction) > 0.8 * np.linalg.norm(step)
     wait_for(lambda: _follower_at_mapped_target(stack), 10, "the follower target")

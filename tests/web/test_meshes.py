@@ -90,11 +90,14 @@ def test_visible_geoms_share_assets_and_know_what_moves():
     model = mujoco.MjModel.from_xml_string(MJCF)
     meshes = cell_meshes(model)
     names = {g.name: g for g in meshes.geoms}
-    assert set(names) == {"floor", "a/link", "a/tip", "b/link", "b/tip"}
-    assert names["floor"].static and not names["a/link"].static
+    assert set(names) == {"a/link", "a/tip", "b/link", "b/tip"}
+    assert not names["a/link"].static
+    # Planes are drawn as grids (a filled floor is the costliest thing a software
+    # renderer can be asked to draw).
+    assert [(p.name, p.half_size_m) for p in meshes.planes] == [("floor", (1.0, 1.0))]
     assert names["a/link"].asset == names["b/link"].asset
     assert names["a/tip"].asset == names["b/tip"].asset
-    assert len(meshes.assets) == 3
+    assert len(meshes.assets) == 2
 
 
 def test_poser_follows_joint_positions():

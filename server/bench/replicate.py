@@ -1,0 +1,366 @@
+"""`replica bench replicate`: the paper's Experiment 1 replayed in the MuJoCo twin.
+
+The primary (left arm) is driven through Target 1 -> 2 -> 3 -> 4 -> 1 -> 3 -> 2 -> 4 (red, blue,
+green, yellow of the Experiment 1 table) with minimum-jerk moves and a dwell at each target;
+the follower (right arm) replicates through the map fitted by each method (DIFF, R-DIFF,
+TA-DIFF by default). Per method: settled follower error at each target, speeds, tracking error
+while moving with and without the velocity feed-forward, and the loop's timing.
+
+The run with feed-forward goes in real time on the loop's own thread (that is what the timing
+numbers measure); the comparison run without feed-forward is stepped faster than real time.
+`--fast` steps both (timing then shows compute only: no rate, no deadlines).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from server.bench.report import add_output_arguments, format_table, write_json
+
+SEQUENCE = ("red", "blue", "green", "yellow", "red", "green", "blue", "yellow")
+DEFAULT_METHODS = ("diff", "rdiff", "tadiff")
+DOWN_WXYZ = np.array([0.0, 1.0, 0.0, 0.0])
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    add_output_arguments(parser)
+    parser.add_argument("--png", type=Path, default=None, help="write the figure (PNG) here")
+    parser.add_argument(
+        "--methods",
+        default=",".join(DEFAULT_METHODS),
+        help="comma-separated mapping methods (default: diff,rdiff,tadiff)",
+    )
+    parser.add_argument("--move-s", type=float, default=4.0, help="duration of each move [s]")
+    parser.add_argument("--dwell-s", type=float, default=2.0, help="dwell at each target [s]")
+    parser.add_argument("--rate-hz", type=float, default=500.0, help="control loop rate [Hz]")
+    parser.add_argument(
+        "--targets",
+        type=int,
+        default=len(SEQUENCE),
+        help=f"visit only the first N targets of the sequence (default {len(SEQUENCE)})",
+    )
+    parser.add_argument(
+        "--fast", action="store_true", help="step every run faster than real time (no timing)"
+    )
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Piecewise minimum-jerk path of the primary target through `points` (workspace frame)."""
+
+    points: np.ndarray  # (M, 3): the start, then each target
+    move_s: float
+    dwell_s: float
+
+    @property
+    def duration_s(self) -> float:
+        return (len(self.points) - 1) * (self.move_s + self.dwell_s)
+
+    def at(self, t_s: float) -> tuple[np.ndarray, bool, int]:
+        """(position (3,), moving, index of the segment) at time t_s."""
+        seg_s = self.move_s + self.dwell_s
+        i = int(min(max(t_s, 0.0) // seg_s, len(self.points) - 2))
+        tau = (t_s - i * seg_s) / self.move_s
+        if tau >= 1.0:
+            return self.points[i + 1].copy(), False, i
+        tau = max(tau, 0.0)
+        s = tau**3 * (10 - 15 * tau + 6 * tau**2)
+        return self.points[i] + s * (self.points[i + 1] - self.points[i]), True, i
+
+    def settle_times(self) -> list[float]:
+        """End of each dwell (one per target) [s]."""
+        seg_s = self.move_s + self.dwell_s
+        return [(i + 1) * seg_s - 1e-6 for i in range(len(self.points) - 1)]
+
+
+@dataclass
+class _Record:
+    t: list[float]
+    moving: list[bool]
+    primary_cmd: list[np.ndarray]
+    primary_act: list[np.ndarray]
+    follower_cmd: list[np.ndarray]
+    follower_act: list[np.ndarray]
+    primary_speed: list[float]
+    follower_speed: list[float]
+    limited: list[bool]
+    tick_ms: list[float]
+
+
+def _new_record() -> _Record:
+    return _Record([], [], [], [], [], [], [], [], [], [])
+
+
+def _trial(
+    method: str,
+    m: Any,
+    *,
+    realtime: bool,
+    feedforward: bool,
+    move_s: float,
+    dwell_s: float,
+    rate_hz: float,
+    models: tuple[Any, Any],
+    sequence: tuple[str, ...] = SEQUENCE,
+) -> dict[str, Any]:
+    # Submodules, not the packages' __init__: see the note in `run`.
+    from sim.config import HOME_TCP_M, paper_cell
+    from sim.loop import ControlLoop
+    from sim.loop_config import LoopConfig
+    from sim.mujoco_backend import MujocoBackend
+
+    cell = paper_cell()
+    primary, follower = cell.primary, cell.followers[0]
+    traj_points = np.array([HOME_TCP_M] + [list(primary.keypoints[k]) for k in sequence])
+    traj = Trajectory(traj_points, move_s, dwell_s)
+    model, ik_model = models
+    backend = MujocoBackend(cell, model)
+    n_ticks = round((traj.duration_s + 0.2) * rate_hz)
+    config = LoopConfig(rate_hz=rate_hz, feedforward=feedforward)
+    loop = ControlLoop(cell, backend, config, ik_model=ik_model)
+    loop.set_follower_map(follower.name, m, map_id=method, force=True)
+    rec = _new_record()
+    moving_flag = [False]
+
+    def listen(s: Any) -> None:
+        p, f = s.robots[primary.name], s.robots[follower.name]
+        rec.t.append(s.loop_time_s)
+        rec.moving.append(moving_flag[0])
+        rec.primary_cmd.append(p.target_position)
+        rec.primary_act.append(p.actual_position)
+        rec.follower_cmd.append(f.target_position)
+        rec.follower_act.append(f.actual_position)
+        rec.primary_speed.append(p.speed_mps)
+        rec.follower_speed.append(f.speed_mps)
+        rec.limited.append(s.speed_scale < 1.0)
+        rec.tick_ms.append(s.last_tick_ms)
+
+    p0, _, _ = traj.at(0.0)
+    loop.set_primary_target(p0, DOWN_WXYZ)
+    loop.engage()
+    loop.add_listener(listen)
+    wall_s = 0.0
+    try:
+        if realtime:
+            start = time.perf_counter()
+            loop.start()
+            # Stream targets at ~250 Hz by wall time, like an operator's device would.
+            while True:
+                t = time.perf_counter() - start
+                if t > traj.duration_s + 0.1:
+                    break
+                p, moving, _ = traj.at(t)
+                moving_flag[0] = moving
+                loop.set_primary_target(p, DOWN_WXYZ)
+                time.sleep(0.004)
+            snap = loop.snapshot()
+            loop.stop()
+            wall_s = time.perf_counter() - start
+        else:
+            for k in range(n_ticks):
+                p, moving, _ = traj.at(k / rate_hz)
+                moving_flag[0] = moving
+                loop.set_primary_target(p, DOWN_WXYZ)
+                snap = loop.run_ticks(1)
+        warnings = backend.warnings()
+    finally:
+        loop.stop()
+        backend.close()
+
+    t = np.array(rec.t)
+    f_cmd, f_act = np.array(rec.follower_cmd), np.array(rec.follower_act)
+    moving = np.array(rec.moving)
+    settled, settled_tracking = [], []
+    for target, t_settle in zip(sequence, traj.settle_times(), strict=True):
+        i = int(np.searchsorted(t, t_settle))
+        i = min(i, len(t) - 1)
+        settled.append(float(np.linalg.norm(f_act[i] - follower.keypoints[target]) * 1e3))
+        settled_tracking.append(float(np.linalg.norm(f_act[i] - f_cmd[i]) * 1e3))
+    track = np.linalg.norm(f_cmd - f_act, axis=1)
+    p_speed = np.nan_to_num(np.array(rec.primary_speed))
+    f_speed = np.nan_to_num(np.array(rec.follower_speed))
+    out: dict[str, Any] = {
+        "settled_error_mm": settled,
+        "settled_tracking_error_mm": settled_tracking,
+        "follower_speed_max_mps": float(f_speed.max()),
+        "primary_speed_max_mps": float(p_speed.max()),
+        "tracking_error_moving_mm": float(np.nanmean(track[moving]) * 1e3),
+        "limited_fraction": float(np.mean(rec.limited)),
+        "ticks": int(snap.seq),
+        # Over the whole run (the snapshot's own percentiles cover the last 2000 ticks).
+        "tick_p50_ms": float(np.percentile(rec.tick_ms[1:], 50)),
+        "tick_p99_ms": float(np.percentile(rec.tick_ms[1:], 99)),
+        "mujoco_warnings": warnings,
+        "record": rec,
+    }
+    if realtime:
+        out["loop_rate_hz"] = snap.seq / wall_s if wall_s > 0 else float("nan")
+        out["deadline_misses"] = int(snap.deadline_misses)
+        out["deadline_miss_rate"] = snap.deadline_misses / max(1, snap.seq)
+    else:
+        out["loop_rate_hz"] = None
+        out["deadline_misses"] = None
+        out["deadline_miss_rate"] = None
+    return out
+
+
+def _figure(path: Path, results: dict[str, dict[str, Any]], records: dict[str, Any]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = list(records)
+    fig, axes = plt.subplots(2, len(methods), figsize=(5.2 * len(methods), 6.4), squeeze=False)
+    colours = ("tab:red", "tab:green", "tab:blue")
+    for j, method in enumerate(methods):
+        rec = records[method]
+        t = np.array(rec.t)
+        cmd, act = np.array(rec.follower_cmd), np.array(rec.follower_act)
+        ax = axes[0][j]
+        for k, axis in enumerate("xyz"):
+            ax.plot(t, cmd[:, k], "--", color=colours[k], lw=1.0, label=f"{axis} command")
+            ax.plot(t, act[:, k], "-", color=colours[k], lw=1.4, alpha=0.8, label=f"{axis} actual")
+        r = results[method]
+        ax.set_title(
+            f"{method.upper()}: follower position (settled max {r['settled_error_max_mm']:.1f} mm)"
+        )
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("position [m] (follower workspace)")
+        ax.grid(alpha=0.3)
+        if j == 0:
+            ax.legend(fontsize=7, ncol=3)
+        ax = axes[1][j]
+        ax.plot(t, rec.primary_speed, color="tab:gray", lw=1.2, label="primary")
+        ax.plot(t, rec.follower_speed, color="tab:purple", lw=1.2, label="follower")
+        ax.set_title(f"velocity norm (ratio {r['speed_ratio']:.2f})")
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("|v| [m/s]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle("Experiment 1 in the twin: Target 1-2-3-4-1-3-2-4")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    # Import submodules rather than the packages' __init__: an editable install made before
+    # the packages had one resolves them as namespace packages outside the repository.
+    from mapping.api import METHODS, fit
+    from mapping.quality import quality as map_quality
+    from server.errors import ServerError
+    from sim.config import paper_cell
+    from sim.ik import build_ik_model
+    from sim.scene import build_model
+
+    methods = [m.strip() for m in str(args.methods).split(",") if m.strip()]
+    unknown = [m for m in methods if m not in METHODS]
+    if not methods or unknown:
+        raise ServerError(
+            f"--methods: unknown {unknown or 'empty list'}; choose from {list(METHODS)}"
+        )
+    if not 1 <= args.targets <= len(SEQUENCE):
+        raise ServerError(f"--targets: must be between 1 and {len(SEQUENCE)}")
+    sequence = SEQUENCE[: args.targets]
+    for name in ("move_s", "dwell_s", "rate_hz"):
+        value = getattr(args, name)
+        if not np.isfinite(value) or value <= 0:
+            raise ServerError(f"--{name.replace('_', '-')}: must be a positive number")
+    cell = paper_cell()
+    models = (build_model(cell), build_ik_model(cell))
+    src = cell.primary.keypoint_array(("red", "blue", "green", "yellow"))
+    dst = cell.followers[0].keypoint_array(("red", "blue", "green", "yellow"))
+    results: dict[str, dict[str, Any]] = {}
+    records: dict[str, Any] = {}
+    rows = []
+    for method in methods:
+        t0 = time.perf_counter()
+        m = fit(method, src, dst)
+        fit_s = time.perf_counter() - t0
+        quality = map_quality(m, (0.2, -0.2, 0.85), (1.0, 0.8, 1.45), spacing=0.02)
+        common = dict(
+            move_s=args.move_s,
+            dwell_s=args.dwell_s,
+            rate_hz=args.rate_hz,
+            models=models,
+            sequence=sequence,
+        )
+        with_ff = _trial(method, m, realtime=not args.fast, feedforward=True, **common)
+        no_ff = _trial(method, m, realtime=False, feedforward=False, **common)
+        records[method] = with_ff.pop("record")
+        no_ff.pop("record")
+        ratio = with_ff["follower_speed_max_mps"] / max(with_ff["primary_speed_max_mps"], 1e-9)
+        res = {
+            "settled_error_mm": with_ff["settled_error_mm"],
+            "settled_error_max_mm": max(with_ff["settled_error_mm"]),
+            "settled_tracking_error_mm": with_ff["settled_tracking_error_mm"],
+            "follower_speed_max_mps": with_ff["follower_speed_max_mps"],
+            "primary_speed_max_mps": with_ff["primary_speed_max_mps"],
+            "speed_ratio": ratio,
+            "tracking_error_moving_mm": with_ff["tracking_error_moving_mm"],
+            "tracking_error_moving_mm_no_feedforward": no_ff["tracking_error_moving_mm"],
+            "settled_error_mm_no_feedforward": no_ff["settled_error_mm"],
+            "limited_fraction": with_ff["limited_fraction"],
+            "loop_rate_hz": with_ff["loop_rate_hz"],
+            "tick_p50_ms": with_ff["tick_p50_ms"],
+            "tick_p99_ms": with_ff["tick_p99_ms"],
+            "deadline_misses": with_ff["deadline_misses"],
+            "deadline_miss_rate": with_ff["deadline_miss_rate"],
+            "ticks": with_ff["ticks"],
+            "mujoco_warnings": with_ff["mujoco_warnings"],
+            "map_error_max_mm": m.report.error_max_m * 1e3,
+            "map_max_gradient": quality.max_gradient,
+            "map_min_det": quality.min_det,
+            "fit_s": fit_s,
+        }
+        results[method] = res
+        rows.append(
+            [
+                method,
+                res["settled_error_max_mm"],
+                res["map_error_max_mm"],
+                res["map_max_gradient"],
+                res["follower_speed_max_mps"],
+                res["speed_ratio"],
+                res["tracking_error_moving_mm"],
+                res["tracking_error_moving_mm_no_feedforward"],
+                res["loop_rate_hz"],
+                res["tick_p99_ms"],
+                res["deadline_miss_rate"],
+            ]
+        )
+    headers = [
+        "method",
+        "settled max mm",
+        "map err mm",
+        "max grad",
+        "follower v max",
+        "v ratio",
+        "track mm (ff)",
+        "track mm (no ff)",
+        "rate Hz",
+        "p99 ms",
+        "miss rate",
+    ]
+    print(format_table(headers, rows, title="Experiment 1 replayed in the twin"))
+    doc = {
+        "mode": "fast" if args.fast else "realtime",
+        "sequence": list(sequence),
+        "move_s": args.move_s,
+        "dwell_s": args.dwell_s,
+        "rate_hz": args.rate_hz,
+        "methods": results,
+    }
+    write_json(args.json, "replicate", doc)
+    if args.png is not None:
+        _figure(args.png, results, records)
+        print(f"figure: {args.png}")
+    return 0

@@ -1,0 +1,259 @@
+"""`replica bench zenoh`: command-to-state round trip over Zenoh against `replica robot-sim`.
+
+Starts `replica robot-sim` in another process on a free loopback port, drives every arm with a
+`ZenohBackend` at `--rate-hz` for `--duration` seconds and measures, per command, the time from
+publishing it to receiving the first joint state that reports it applied. Also counts lost
+messages (commands the robot side never saw, gaps in the state stream) and the CPU used by
+each process. Targets on loopback: p99 <= 2 ms, nothing lost over 60 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+
+from server.bench.report import add_output_arguments, format_table, write_json
+
+TARGET_P99_MS = 2.0
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    add = parser.add_argument
+    add("--duration", type=float, default=60.0, help="measured seconds (default 60)")
+    add("--warmup", type=float, default=1.0, help="unmeasured seconds first (default 1)")
+    add("--rate-hz", type=float, default=500.0, help="command rate per arm [Hz] (default 500)")
+    add("--robots", default="left_arm,right_arm", help="comma-separated arms (default both)")
+    add("--fixed-rate", action="store_true", help="robot-sim ticks on its clock only")
+    add_output_arguments(parser)
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@contextlib.contextmanager
+def robot_sim_process(
+    endpoint: str, robots: str, *, extra: tuple[str, ...] = (), ready_timeout_s: float = 60.0
+) -> Iterator[subprocess.Popen[str]]:
+    """`replica robot-sim` listening on `endpoint`, ready when yielded; always terminated."""
+    from server.errors import ServerError
+
+    cmd = [sys.executable, "-m", "server.cli", "robot-sim", "--robots", robots]
+    cmd += ["--zenoh-listen", endpoint, *extra]
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ)
+    )
+    try:
+        _wait_ready(proc, ready_timeout_s)
+        yield proc
+    except TimeoutError as exc:
+        raise ServerError(f"robot-sim: {exc}") from None
+    finally:
+        stop_process(proc)
+
+
+def _wait_ready(proc: subprocess.Popen[str], timeout_s: float) -> None:
+    box: list[str] = []
+    reader = threading.Thread(target=lambda: box.append(proc.stdout.readline()), daemon=True)
+    reader.start()
+    reader.join(timeout_s)
+    if not box or not box[0].startswith("robot-sim: ready"):
+        err = ""
+        if proc.poll() is not None and proc.stderr is not None:
+            err = proc.stderr.read()[-2000:]
+        raise TimeoutError(f"not ready within {timeout_s} s {err}".strip())
+
+
+def stop_process(proc: subprocess.Popen[str], timeout_s: float = 5.0) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout_s)
+
+
+def _cpu_s(proc: Any) -> float:
+    t = proc.cpu_times()
+    return float(t.user + t.system)
+
+
+def measure(
+    endpoint: str,
+    robots: tuple[str, ...],
+    *,
+    duration_s: float,
+    warmup_s: float,
+    rate_hz: float,
+    sim_pid: int,
+) -> dict[str, Any]:
+    """Drive `robots` over Zenoh against the robot-sim at `endpoint`; the bench's results."""
+    import psutil
+
+    from server.errors import ServerError
+    from sim.robot_sim import STATS_TOPIC, query_stats
+    from sim.zenoh_backend import ZenohBackend
+    from sim.zenoh_session import ZenohConfig, ros_key
+
+    backend = ZenohBackend(robots, ZenohConfig(connect=(endpoint,)))
+    try:
+        if not backend.wait_for_states(10.0):
+            raise ServerError(f"bench zenoh: no joint states from robot-sim at {endpoint}")
+        me, sim = psutil.Process(), psutil.Process(sim_pid)
+        period = 1.0 / rate_hz
+        rng = np.random.default_rng(0)
+        phase = rng.uniform(0, 2 * np.pi, size=6)
+
+        def drive(seconds: float) -> tuple[int, float]:
+            t0 = time.monotonic()
+            k = 0
+            while True:
+                deadline = t0 + k * period
+                now = time.monotonic()
+                if deadline - t0 >= seconds:
+                    time.sleep(max(0.0, t0 + seconds - now))
+                    return k, time.monotonic() - t0
+                if deadline > now:
+                    time.sleep(deadline - now)
+                # Slow sinusoidal joint speeds: the arms move a little and stay in range.
+                v = 0.05 * np.sin(2 * np.pi * 0.5 * k * period + phase)
+                for robot in robots:
+                    backend.send_joint_velocities(robot, v)
+                k += 1
+
+        drive(warmup_s)
+        for robot in robots:
+            backend.take_round_trips_s(robot)
+        before = backend.health()
+        cpu0_me, cpu0_sim, wall0 = _cpu_s(me), _cpu_s(sim), time.monotonic()
+        ticks, elapsed = drive(duration_s)
+        time.sleep(0.05)  # the last commands' states are in flight
+        wall = time.monotonic() - wall0
+        cpu_me, cpu_sim = _cpu_s(me) - cpu0_me, _cpu_s(sim) - cpu0_sim
+        after = backend.health()
+        rts = {r: backend.take_round_trips_s(r) for r in robots}
+        stats = query_stats(backend.session, ros_key(STATS_TOPIC))
+    finally:
+        backend.close()
+    # Commands the loop asked for, including those a fault kept from the wire.
+    sent = sum(
+        a.commands_sent + a.commands_suppressed - b.commands_sent - b.commands_suppressed
+        for a, b in zip(after.robots, before.robots, strict=True)
+    )
+    states_lost = sum(
+        a.states_lost - b.states_lost for a, b in zip(after.robots, before.robots, strict=True)
+    )
+    suppressed = sum(
+        a.commands_suppressed - b.commands_suppressed
+        for a, b in zip(after.robots, before.robots, strict=True)
+    )
+    received = sum(int(stats["robots"][r]["commands_received"]) for r in robots)
+    # Every command ever sent (warm-up included) against every command robot-sim received.
+    commands_lost = sum(a.commands_sent for a in after.robots) - received
+    all_rt = np.concatenate([rts[r] for r in robots]) * 1e3
+    per_arm = {
+        r: {
+            "round_trip_ms_p50": _pct(rts[r] * 1e3, 50),
+            "round_trip_ms_p99": _pct(rts[r] * 1e3, 99),
+            "round_trips": len(rts[r]),
+            "states_received": a.states_received - b.states_received,
+        }
+        for r, a, b in zip(robots, after.robots, before.robots, strict=True)
+    }
+    return {
+        "arms": len(robots),
+        "robots": list(robots),
+        "duration_s": elapsed,
+        "rate_hz": ticks / elapsed if elapsed > 0 else 0.0,
+        "rate_hz_requested": rate_hz,
+        "messages_sent": sent,
+        "messages_lost": int(max(commands_lost, 0) + states_lost),
+        "commands_lost": int(max(commands_lost, 0)),
+        "states_lost": int(states_lost),
+        "commands_suppressed_by_faults": int(suppressed),
+        "round_trips": len(all_rt),
+        "commands_without_round_trip": int(sent - len(all_rt)),
+        "round_trip_ms_p50": _pct(all_rt, 50),
+        "round_trip_ms_p90": _pct(all_rt, 90),
+        "round_trip_ms_p99": _pct(all_rt, 99),
+        "round_trip_ms_max": float(all_rt.max()) if len(all_rt) else float("nan"),
+        "cpu_percent_bench": 100.0 * cpu_me / wall,
+        "cpu_percent_robot_sim": 100.0 * cpu_sim / wall,
+        "robot_sim_ticks": int(stats["ticks"]),
+        "per_arm": per_arm,
+        "target_round_trip_ms_p99": TARGET_P99_MS,
+        "meets_target": bool(
+            len(all_rt)
+            and _pct(all_rt, 99) <= TARGET_P99_MS
+            and commands_lost + states_lost + suppressed == 0
+        ),
+    }
+
+
+def _pct(values: np.ndarray, q: float) -> float:
+    return float(np.percentile(values, q)) if len(values) else float("nan")
+
+
+def run(args: argparse.Namespace) -> int:
+    from server.errors import SettingsError
+
+    if not args.duration > 0 or not args.rate_hz > 0 or args.warmup < 0:
+        raise SettingsError("--duration and --rate-hz must be > 0, --warmup >= 0")
+    robots = tuple(r.strip() for r in args.robots.split(",") if r.strip())
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    extra = ("--fixed-rate",) if args.fixed_rate else ()
+    with robot_sim_process(endpoint, ",".join(robots), extra=extra) as proc:
+        res = measure(
+            endpoint,
+            robots,
+            duration_s=args.duration,
+            warmup_s=args.warmup,
+            rate_hz=args.rate_hz,
+            sim_pid=proc.pid,
+        )
+    res["robot_sim_tick"] = "fixed" if args.fixed_rate else "on-command"
+    rows = [
+        [r, v["round_trips"], v["round_trip_ms_p50"], v["round_trip_ms_p99"]]
+        for r, v in res["per_arm"].items()
+    ]
+    rows.append(["all", res["round_trips"], res["round_trip_ms_p50"], res["round_trip_ms_p99"]])
+    print(
+        format_table(
+            ["arm", "round trips", "p50 ms", "p99 ms"],
+            rows,
+            title=f"zenoh round trip, {res['arms']} arms at {res['rate_hz']:.1f} Hz "
+            f"for {res['duration_s']:.1f} s (target p99 <= {TARGET_P99_MS} ms)",
+        )
+    )
+    print(
+        format_table(
+            ["sent", "lost", "cmd lost", "states lost", "suppressed", "cpu bench %", "cpu sim %"],
+            [
+                [
+                    res["messages_sent"],
+                    res["messages_lost"],
+                    res["commands_lost"],
+                    res["states_lost"],
+                    res["commands_suppressed_by_faults"],
+                    res["cpu_percent_bench"],
+                    res["cpu_percent_robot_sim"],
+                ]
+            ],
+        )
+    )
+    write_json(args.json, "zenoh", res)
+    return 0

@@ -1,0 +1,286 @@
+"""ZenohBackend against a real robot side on loopback Zenoh (RobotSim in this process, or a
+raw Zenoh session publishing hand-made joint states)."""
+
+from __future__ import annotations
+
+import socket
+import struct
+import time
+from collections.abc import Callable, Iterator
+
+import numpy as np
+import pytest
+
+from sim import MujocoBackend
+from sim.cdr import encode_float64_array, encode_joint_state
+from sim.errors import BackendError
+from sim.robot_sim import RobotSim, RobotSimConfig, query_stats
+from sim.zenoh_backend import STAMP_FORMAT, ZenohBackend
+from sim.zenoh_session import UR_JOINT_NAMES, ZenohConfig, open_session
+
+ROBOTS = ("left_arm", "right_arm")
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def wait_until(cond: Callable[[], object], timeout_s: float = 5.0) -> float:
+    """Seconds until cond() is truthy; fails the test after timeout_s."""
+    t0 = time.monotonic()
+    while not cond():
+        if time.monotonic() - t0 > timeout_s:
+            pytest.fail(f"condition not met within {timeout_s} s")
+        time.sleep(0.002)
+    return time.monotonic() - t0
+
+
+@pytest.fixture
+def cell_model(cell, paper_model):
+    return cell, paper_model
+
+
+def make_sim(cell_model, zc: ZenohConfig, **kw) -> RobotSim:
+    cell, model = cell_model
+    sim = RobotSim(MujocoBackend(cell, model=model), RobotSimConfig(ROBOTS, zc, **kw))
+    sim.start()
+    return sim
+
+
+@pytest.fixture
+def link(cell_model) -> Iterator[tuple[RobotSim, ZenohBackend, str]]:
+    ep = free_endpoint()
+    sim = make_sim(cell_model, ZenohConfig(listen=(ep,)))
+    backend = ZenohBackend(ROBOTS, ZenohConfig(connect=(ep,)))
+    try:
+        assert backend.wait_for_states(10.0)
+        yield sim, backend, ep
+    finally:
+        backend.close()
+        sim.stop()
+
+
+def drive(backend: ZenohBackend, robot: str, v: np.ndarray, seconds: float) -> None:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        backend.send_joint_velocities(robot, v)
+        time.sleep(0.002)
+
+
+def test_commands_move_the_named_arm_and_states_come_back(link):
+    _, backend, _ = link
+    q0 = {r: backend.read_state(r).positions.copy() for r in ROBOTS}
+    v = np.array([0.3, 0, 0, 0, 0, 0])
+    drive(backend, "right_arm", v, 0.5)
+    st = backend.read_state("right_arm")
+    assert st.names == UR_JOINT_NAMES
+    moved = st.positions - q0["right_arm"]
+    assert 0.08 < moved[0] < 0.2  # 0.3 rad/s for 0.5 s, minus the servo's lag
+    assert np.all(np.abs(moved[1:]) < 0.02)
+    np.testing.assert_allclose(backend.read_state("left_arm").positions, q0["left_arm"], atol=0.01)
+    assert np.isfinite(st.gripper)
+    h = backend.health()
+    assert h.ok and {r.robot for r in h.robots} == set(ROBOTS)
+    assert backend.take_round_trips_s("right_arm").size > 50
+
+
+def test_robot_side_watchdog_stops_an_arm_without_commands(link):
+    sim, backend, _ = link
+    drive(backend, "right_arm", np.array([0.3, 0, 0, 0, 0, 0]), 0.3)
+    assert abs(backend.read_state("right_arm").velocities[0]) > 0.2
+    time.sleep(0.25)  # > command_timeout_s (0.1) + the servo settling
+    assert abs(backend.read_state("right_arm").velocities[0]) < 0.01
+    stats = {s.robot: s for s in sim.stats()}
+    assert stats["right_arm"].watchdog_stops == 1
+    assert stats["right_arm"].watchdog_active
+
+
+def test_command_lengths_are_checked_before_sending(link):
+    _, backend, _ = link
+    sent = backend.health().robots[1].commands_sent
+    for bad in (np.zeros(5), np.zeros(7), np.zeros((2, 6)), np.array([0, 0, np.nan, 0, 0, 0])):
+        with pytest.raises(BackendError, match="right_arm"):
+            backend.send_joint_velocities("right_arm", bad)
+    with pytest.raises(BackendError, match="unknown robot"):
+        backend.send_joint_velocities("third_arm", np.zeros(6))
+    with pytest.raises(BackendError, match=r"\[0, 1\]"):
+        backend.send_gripper("right_arm", 1.5)
+    assert backend.health().robots[1].commands_sent == sent
+
+
+def test_robot_sim_drops_wrong_length_commands_like_the_ur_driver(link):
+    sim, _, ep = link
+    raw = open_session(ZenohConfig(connect=(ep,)))
+    try:
+        key = "right_arm/forward_velocity_controller/commands"
+        wait_until(
+            lambda: (
+                (raw.put(key, encode_float64_array(np.zeros(5))), sim.stats())[1][
+                    1
+                ].commands_rejected
+                > 0
+            )
+        )
+        raw.put(key, b"\x00\x01\x00\x00garbage")
+        wait_until(lambda: sim.stats()[1].commands_rejected >= 2)
+        stats = query_stats(raw, sim.stats_key)
+        assert stats["robots"]["right_arm"]["commands_rejected"] >= 2
+        assert stats["robots"]["right_arm"]["commands_received"] == 0
+    finally:
+        raw.close()
+
+
+def test_gripper_command_reaches_the_twin(link):
+    _, backend, _ = link
+    end = time.monotonic() + 3.0
+    while backend.read_state("left_arm").gripper < 0.5 and time.monotonic() < end:
+        backend.send_gripper("left_arm", 1.0)
+        time.sleep(0.02)
+    assert backend.read_state("left_arm").gripper > 0.5
+
+
+def test_stale_states_fault_within_200ms_then_recover_with_a_new_robot_side(link, cell_model):
+    sim, backend, ep = link
+    drive(backend, "right_arm", np.zeros(6), 0.05)
+    sim.stop()
+    t_fault = wait_until(lambda: backend.fault("right_arm") is not None, 1.0)
+    assert t_fault < 0.2
+    assert "right_arm" in backend.fault("right_arm") and "stale" in backend.fault("right_arm")
+    with pytest.raises(BackendError, match="right_arm: joint states stale"):
+        backend.read_state("right_arm")
+    before = backend.health().robots[1]
+    backend.send_joint_velocities("right_arm", np.ones(6) * 0.1)
+    after = backend.health().robots[1]
+    assert after.commands_suppressed == before.commands_suppressed + 1
+    assert after.commands_sent == before.commands_sent
+    assert not backend.health().ok
+
+    sim2 = make_sim(cell_model, ZenohConfig(listen=(ep,)))
+    try:
+        wait_until(lambda: backend.fault("right_arm") is None, 10.0)
+        assert backend.read_state("right_arm").positions.shape == (6,)
+    finally:
+        sim2.stop()
+
+
+def test_through_a_router_with_both_sides_in_client_mode(cell_model):
+    ep = free_endpoint()
+    router = open_session(ZenohConfig(mode="router", listen=(ep,)))
+    sim = backend = None
+    try:
+        sim = make_sim(cell_model, ZenohConfig(mode="client", connect=(ep,)))
+        backend = ZenohBackend(ROBOTS, ZenohConfig(mode="client", connect=(ep,)))
+        assert backend.wait_for_states(10.0)
+        q0 = backend.read_state("left_arm").positions[0]
+        drive(backend, "left_arm", np.array([-0.3, 0, 0, 0, 0, 0]), 0.4)
+        assert backend.read_state("left_arm").positions[0] < q0 - 0.05
+    finally:
+        if backend is not None:
+            backend.close()
+        if sim is not None:
+            sim.stop()
+        router.close()
+
+
+# --- hand-made joint states from a raw Zenoh session ------------------------------------------
+
+
+@pytest.fixture
+def raw_link() -> Iterator[tuple[ZenohBackend, object]]:
+    ep = free_endpoint()
+    backend = ZenohBackend(("right_arm",), ZenohConfig(listen=(ep,)))
+    raw = open_session(ZenohConfig(connect=(ep,)))
+    try:
+        yield backend, raw
+    finally:
+        raw.close()
+        backend.close()
+
+
+def put_state(raw, names, q, seq: int | None = None) -> None:
+    att = None if seq is None else struct.pack(STAMP_FORMAT, seq, 0)
+    payload = encode_joint_state(names, q, np.zeros(len(q)), stamp_s=time.time())
+    raw.put("right_arm/joint_states", payload, attachment=att)
+
+
+def test_joints_are_matched_by_name_not_position(raw_link):
+    backend, raw = raw_link
+    names = ("wrist_3_joint", "elbow_joint", "extra_joint", *UR_JOINT_NAMES[:2], "gripper")
+    names = (*names, *UR_JOINT_NAMES[3:5])
+    value = {n: float(i) for i, n in enumerate(names)}
+    q = [value[n] for n in names]
+    wait_until(lambda: (put_state(raw, names, q), backend.health().robots[0].states_received)[1])
+    st = backend.read_state("right_arm")
+    np.testing.assert_array_equal(st.positions, [value[n] for n in UR_JOINT_NAMES])
+    assert st.gripper == value["gripper"]
+
+
+def test_malformed_states_are_counted_and_ignored(raw_link):
+    backend, raw = raw_link
+    good = np.arange(6, dtype=float)
+    wait_until(
+        lambda: (put_state(raw, UR_JOINT_NAMES, good), backend.fault("right_arm"))[1] is None
+    )
+    bad_payloads = [
+        b"",
+        b"\x00\x01\x00\x00",
+        encode_joint_state(UR_JOINT_NAMES, good)[:30],
+        b"\x00\x01\x00\x00" + bytes(range(200)),
+        encode_joint_state(UR_JOINT_NAMES[:5], good[:5]),  # a joint is missing
+        encode_joint_state(UR_JOINT_NAMES, [0, 0, np.nan, 0, 0, 0]),
+    ]
+    for payload in bad_payloads:
+        raw.put("right_arm/joint_states", payload)
+    wait_until(lambda: backend.health().robots[0].states_malformed == len(bad_payloads))
+    put_state(raw, UR_JOINT_NAMES, good)
+    np.testing.assert_array_equal(backend.read_state("right_arm").positions, good)
+    assert backend.fault("right_arm") is None
+    assert "ignored a state" in backend.health().robots[0].last_error
+
+
+def test_a_sequence_gap_is_a_fault_until_states_flow_again(raw_link):
+    backend, raw = raw_link
+    q = np.zeros(6)
+    seq = 1
+    while backend.health().robots[0].states_received == 0:
+        put_state(raw, UR_JOINT_NAMES, q, seq)
+        seq += 1
+        time.sleep(0.002)
+        assert seq < 3000
+    for _ in range(5):
+        put_state(raw, UR_JOINT_NAMES, q, seq)
+        seq += 1
+    seq += 3  # three states lost
+    put_state(raw, UR_JOINT_NAMES, q, seq)
+    wait_until(lambda: backend.fault("right_arm") is not None, 1.0)
+    assert "sequence gap: 3 joint states lost" in backend.fault("right_arm")
+    with pytest.raises(BackendError, match="sequence gap"):
+        backend.read_state("right_arm")
+    assert backend.health().robots[0].states_lost == 3
+
+    t0 = time.monotonic()
+    while backend.fault("right_arm") is not None:
+        seq += 1
+        put_state(raw, UR_JOINT_NAMES, q, seq)
+        time.sleep(0.002)
+        assert time.monotonic() - t0 < 2.0
+    assert time.monotonic() - t0 >= 0.09  # held for state_timeout_s after the gap
+    backend.read_state("right_arm")
+
+
+def test_no_state_yet_is_a_fault_naming_the_key(raw_link):
+    backend, _ = raw_link
+    assert "no joint state received yet on 'right_arm/joint_states'" in backend.fault("right_arm")
+    with pytest.raises(BackendError, match="no joint state"):
+        backend.read_state("right_arm")
+    assert not backend.wait_for_states(0.05)
+
+
+def test_close_is_idempotent_and_final(raw_link):
+    backend, _ = raw_link
+    backend.close()
+    backend.close()
+    with pytest.raises(BackendError, match="closed"):
+        backend.send_joint_velocities("right_arm", np.zeros(6))

@@ -1,0 +1,355 @@
+"""The real-arm path as separate processes on loopback: `replica robot-sim` and a ZenohBackend
+(default run), and `replica serve --backend zenoh` driving it end to end (slow)."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sim.zenoh_backend import ZenohBackend
+from sim.zenoh_session import ZenohConfig
+from tests.sim.test_zenoh_backend import free_endpoint, wait_until
+
+REPO = Path(__file__).resolve().parents[2]
+ROBOTS = ("left_arm", "right_arm")
+
+
+class Proc:
+    """A child process whose stdout is drained; `ready` when a line starts with `marker`."""
+
+    def __init__(self, args: list[str], marker: str, env: dict[str, str] | None = None) -> None:
+        self.lines: list[str] = []
+        self._ready = threading.Event()
+        self._marker = marker
+        self.proc = subprocess.Popen(
+            args,
+            cwd=REPO,
+            env={**os.environ, **(env or {})},
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        threading.Thread(target=self._drain, daemon=True).start()
+
+    def _drain(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.append(line)
+            if line.startswith(self._marker):
+                self._ready.set()
+
+    def wait_ready(self, timeout_s: float = 90.0) -> Proc:
+        if not self._ready.wait(timeout_s):
+            self.stop()
+            pytest.fail(f"not ready within {timeout_s} s:\n{''.join(self.lines)[-3000:]}")
+        return self
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait(10)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(15)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+
+def robot_sim(*args: str) -> Proc:
+    cmd = [sys.executable, "-m", "server.cli", "robot-sim", "--robots", ",".join(ROBOTS), *args]
+    return Proc(cmd, "robot-sim: ready")
+
+
+def router(endpoint: str) -> Proc:
+    code = (
+        "import sys, time\n"
+        "from sim.zenoh_session import ZenohConfig, open_session\n"
+        f"s = open_session(ZenohConfig(mode='router', listen=({endpoint!r},)))\n"
+        "print('router: ready', flush=True)\n"
+        "time.sleep(3600)  # killed by the test fixture\n"
+    )
+    p = Proc([sys.executable, "-c", code], "router: ready")
+    return p
+
+
+@pytest.fixture
+def procs() -> Iterator[list[Proc]]:
+    """Every child started by a test; all are killed afterwards, whatever happened."""
+    started: list[Proc] = []
+    try:
+        yield started
+    finally:
+        for p in reversed(started):
+            p.stop()
+
+
+def test_backend_and_robot_sim_processes_kill_and_restart(procs):
+    ep = free_endpoint()
+    sim = robot_sim("--zenoh-listen", ep)
+    procs.append(sim)
+    sim.wait_ready()
+    backend = ZenohBackend(ROBOTS, ZenohConfig(connect=(ep,)))
+    try:
+        assert backend.wait_for_states(10.0)
+        q0 = backend.read_state("right_arm").positions.copy()
+        end = time.monotonic() + 0.5
+        while time.monotonic() < end:
+            backend.send_joint_velocities("right_arm", np.array([0, 0, 0, 0, 0, 0.5]))
+            time.sleep(0.002)
+        assert backend.read_state("right_arm").positions[5] > q0[5] + 0.1
+
+        sim.kill()
+        t_fault = wait_until(lambda: backend.fault("right_arm") and backend.fault("left_arm"), 2)
+        assert t_fault < 0.2, t_fault
+        sent = backend.health().robots[1].commands_sent
+        backend.send_joint_velocities("right_arm", np.zeros(6))
+        assert backend.health().robots[1].commands_sent == sent  # nothing goes out
+
+        sim2 = robot_sim("--zenoh-listen", ep)
+        procs.append(sim2)
+        sim2.wait_ready()
+        wait_until(lambda: backend.fault("right_arm") is None, 15.0)
+        # A fresh twin: the arm is back home, commands flow again.
+        np.testing.assert_allclose(backend.read_state("right_arm").positions, q0, atol=0.01)
+        backend.send_joint_velocities("right_arm", np.zeros(6))
+        assert backend.health().robots[1].commands_sent == sent + 1
+    finally:
+        backend.close()
+
+
+def test_control_loop_follows_over_zenoh_and_stops_when_robot_sim_dies(
+    procs, cell, paper_ik_model
+):
+    """The loop drives the robot-sim process: the follower reaches its mapped target, a kill is
+    a loop fault within 200 ms and commanding stops, a new robot-sim works after reset."""
+    from sim import ControlLoop, LoopConfig
+    from tests.sim.maps import AffineTestMap
+
+    ep = free_endpoint()
+    sim = robot_sim("--zenoh-listen", ep)
+    procs.append(sim)
+    sim.wait_ready()
+    backend = ZenohBackend(ROBOTS, ZenohConfig(connect=(ep,)))
+    assert backend.wait_for_states(10.0)
+    offset = np.array([0.05, 0.04, -0.03])
+    loop = ControlLoop(cell, backend, LoopConfig(), ik_model=paper_ik_model)
+    loop.set_follower_map("right_arm", AffineTestMap(np.eye(3), offset))
+    down = np.array([0.0, 1.0, 0.0, 0.0])
+
+    def follow(primary: np.ndarray, timeout_s: float = 30.0) -> None:
+        loop.engage()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout_s:
+            loop.set_primary_target(primary, down)
+            snap = loop.snapshot()
+            assert snap.fault is None, snap.fault
+            right = snap.robots["right_arm"]
+            if (
+                right.target_position is not None
+                and np.linalg.norm(right.target_position - (primary + offset)) < 1e-3
+                and right.tracking_error_m is not None
+                and right.tracking_error_m < 0.01
+            ):
+                return
+            time.sleep(0.02)
+        pytest.fail(f"follower did not reach {primary + offset}: {loop.snapshot().robots}")
+
+    loop.start()
+    try:
+        follow(np.array([0.55, 0.22, 1.15]))
+        sim.kill()
+        t0 = time.monotonic()
+        while loop.snapshot().fault is None:
+            loop.set_primary_target(np.array([0.55, 0.22, 1.15]), down)
+            time.sleep(0.002)
+            assert time.monotonic() - t0 < 2.0, "no fault after killing robot-sim"
+        assert time.monotonic() - t0 < 0.2
+        snap = loop.snapshot()
+        assert "joint states stale" in snap.fault and "_arm" in snap.fault
+        assert not snap.engaged
+        sent = [h.commands_sent for h in backend.health().robots]
+        time.sleep(0.2)
+        assert [h.commands_sent for h in backend.health().robots] == sent  # commanding stopped
+
+        sim2 = robot_sim("--zenoh-listen", ep)
+        procs.append(sim2)
+        sim2.wait_ready()
+        assert backend.wait_for_states(15.0)
+        time.sleep(0.15)  # past the restart's sequence break
+        loop.reset()
+        seq = loop.snapshot().seq
+        wait_until(lambda: loop.snapshot().seq > seq + 2, 2.0)  # a snapshot after the reset
+        assert loop.snapshot().fault is None, loop.snapshot().fault
+        follow(np.array([0.62, 0.30, 1.10]))
+    finally:
+        loop.stop()
+        backend.close()
+
+
+# --- replica serve --backend zenoh ------------------------------------------------------------
+
+
+def _serve(data_dir: Path, ep: str, env: dict[str, str] | None = None) -> tuple[Proc, str]:
+    from tests.server.conftest import TOKEN
+
+    cmd = [sys.executable, "-m", "server.cli", "serve", "--no-ui", "--port", "0"]
+    cmd += ["--data-dir", str(data_dir), "--backend", "zenoh", "--zenoh-connect", ep]
+    given = {"REPLICA_API_TOKEN": TOKEN, "REPLICA_QUALITY_SPACING_M": "0.1", **(env or {})}
+    p = Proc(cmd, "replica: ready", given)
+    p.wait_ready(180)
+    import re
+
+    url = next(m.group(1) for ln in p.lines if (m := re.search(r"REST (http://\S+)/api/v1", ln)))
+    return p, url
+
+
+class Teleop:
+    """A small REST client that also streams primary targets (the loop's target watchdog)."""
+
+    def __init__(self, url: str) -> None:
+        import httpx
+
+        from tests.server.conftest import AUTH
+
+        self.http = httpx.Client(base_url=f"{url}/api/v1/teleop", headers=AUTH, timeout=30)
+        self.target: list[float] | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._stream, daemon=True)
+        self._thread.start()
+
+    def _stream(self) -> None:
+        while not self._stop.wait(0.02):
+            if self.target is not None:
+                # The test reports what it sees; the stream just retries.
+                with contextlib.suppress(Exception):
+                    self.http.put(
+                        "/primary-target", json={"position": self.target, "wxyz": [0, 1, 0, 0]}
+                    )
+
+    def state(self) -> dict:
+        return self.http.get("/state").json()
+
+    def post(self, what: str) -> dict:
+        r = self.http.post(f"/{what}")
+        assert r.status_code == 200, r.text
+        return r.json()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.http.close()
+
+
+def _until(fn: Callable[[], object], timeout_s: float, what: str) -> object:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        value = fn()
+        if value:
+            return value
+        time.sleep(0.01)
+    pytest.fail(f"{what}: not within {timeout_s} s")
+
+
+def _follower_reaches(t: Teleop, primary: list[float], follower: list[float]) -> None:
+    """Engage and wait until the follower stands at its mapped target.
+
+    On this shared 2-core machine a process can stall for more than the 100 ms state timeout;
+    such a fault is real and latched, so the test resets and re-engages (at most twice) and
+    reports the faults it saw if the follower never gets there.
+    """
+    t.target = primary
+    faults: list[str] = []
+
+    def close_enough() -> bool:
+        s = t.state()
+        if s["fault"] is not None:
+            faults.append(s["fault"])
+            if len(faults) > 2:
+                pytest.fail(f"faults while following: {faults}")
+            t.post("reset")
+            t.post("engage")
+            return False
+        right = s["robots"]["right_arm"]
+        if right["actual"] is None or right["target"] is None:
+            return False
+        target = np.array(right["target"]["position"])
+        actual = np.array(right["actual"]["position"])
+        return bool(
+            np.linalg.norm(target - follower) < 0.02 and np.linalg.norm(actual - target) < 0.01
+        )
+
+    if not t.state()["engaged"]:
+        t.post("engage")
+    _until(close_enough, 60, "follower reaches its mapped target")
+    if faults:
+        print(f"faults seen (and reset) while following: {faults}")
+
+
+def _end_to_end(procs: list[Proc], tmp_path: Path, mode: str) -> None:
+    from tests.server.conftest import LEFT, RIGHT
+
+    ep = free_endpoint()
+    if mode == "client":
+        procs.append(router(ep).wait_ready())
+        sim_args = ("--zenoh-mode", "client", "--zenoh-connect", ep)
+        env = {"REPLICA_ZENOH__MODE": "client"}
+    else:
+        sim_args, env = ("--zenoh-listen", ep), {}
+    sim = robot_sim(*sim_args)
+    procs.append(sim)
+    sim.wait_ready()
+    serve, url = _serve(tmp_path / "data", ep, env)
+    procs.append(serve)
+    t = Teleop(url)
+    try:
+        _until(lambda: t.state()["loop"] is not None, 30, "loop running")
+        if t.state()["fault"]:
+            t.post("reset")
+        _until(lambda: t.state()["robots"]["right_arm"]["map_id"] is not None, 120, "demo map")
+        _follower_reaches(t, LEFT["blue"], RIGHT["blue"])
+
+        sim.kill()
+        t0 = time.monotonic()
+        s = _until(lambda: (st := t.state())["fault"] and st, 5, "fault after killing robot-sim")
+        assert time.monotonic() - t0 < 0.2 + 0.05  # + one HTTP poll
+        assert "joint states stale" in s["fault"] and "_arm" in s["fault"]
+        assert s["engaged"] is False
+        time.sleep(0.3)
+        assert t.state()["fault"] is not None  # latched: nothing resumes by itself
+
+        sim2 = robot_sim(*sim_args)
+        procs.append(sim2)
+        sim2.wait_ready()
+
+        def reset_ok() -> bool:
+            t.post("reset")
+            time.sleep(0.05)
+            return t.state()["fault"] is None
+
+        _until(reset_ok, 30, "reset clears the fault once states flow again")
+        _follower_reaches(t, LEFT["red"], RIGHT["red"])
+    finally:
+        t.close()
+
+
+@pytest.mark.slow
+def test_serve_drives_robot_sim_over_zenoh_peer_to_peer(procs, tmp_path):
+    _end_to_end(procs, tmp_path, "peer")
+
+
+@pytest.mark.slow
+def test_serve_drives_robot_sim_through_a_router_in_client_mode(procs, tmp_path):
+    _end_to_end(procs, tmp_path, "client")
