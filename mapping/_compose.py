@@ -154,8 +154,8 @@ def compose(
         d_min, span = 0.1, 0.1
 
     for _ in range(max_iterations):
-        pos_todo = F >= tol_m and not pos_stalled
-        ori_todo = Q is not None and FO >= tol_rad and not ori_stalled
+        pos_todo = tol_m <= F and not pos_stalled
+        ori_todo = Q is not None and tol_rad <= FO and not ori_stalled
         if not pos_todo and not ori_todo:
             break
         if ori_todo:
@@ -165,7 +165,9 @@ def compose(
             if th > 0:
                 w = rv / th
                 cost = _orientation_cost(P, Q, QG, P[n], w, th)
-                rho_b, fo = _search(cost, 3.0 / d_min, lo_frac=min(1e-3, 0.01 / (span * 3.0 / d_min)))
+                rho_b, fo = _search(
+                    cost, 3.0 / d_min, lo_frac=min(1e-3, 0.01 / (span * 3.0 / d_min))
+                )
                 if fo < FO:
                     d = P - P[n]
                     half = 0.5 * th * np.exp(-(rho_b**2) * np.einsum("ij,ij->i", d, d))
@@ -203,15 +205,15 @@ def compose(
         # (both lists grow together while both are active; once one stops it never restarts,
         # and orientation steps past the last position step see the final positions).
 
-    res.converged = F < tol_m and (Q is None or FO < tol_rad)
+    res.converged = tol_m > F and (Q is None or tol_rad > FO)
     if not res.converged:
         parts = []
-        if F >= tol_m:
+        if tol_m <= F:
             parts.append(
                 f"position error {F * 1e3:.3g} mm >= tol_m"
                 + (" (no step lowers it)" if pos_stalled else f" after {len(kinds)} steps")
             )
-        if Q is not None and FO >= tol_rad:
+        if Q is not None and tol_rad <= FO:
             parts.append(f"orientation error {FO:.3g} rad >= tol_rad")
         res.message = "; ".join(parts)
     z3 = np.zeros((0, 3))
@@ -262,7 +264,7 @@ def _position_step(P, G, F, err, mu, rotation, center, backtrack):
                 break
         if best is None:
             return None
-    f, kind, c, rho, vec, origin = best
+    _, kind, c, rho, vec, origin = best
     P_new = _apply(P, kind, c, rho, vec, origin)
     return kind, c, rho, vec, origin, P_new, bt
 

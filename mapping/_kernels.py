@@ -87,8 +87,19 @@ def warmup() -> float:
         return 0.0
     k = impl()
     z3 = np.zeros((1, 3))
-    args = (np.zeros(1, dtype=np.int64), z3, np.ones(1), z3, z3, z3, np.zeros(1),
-            z3, np.ones(1), z3, np.zeros(1))
+    args = (
+        np.zeros(1, dtype=np.int64),
+        z3,
+        np.ones(1),
+        z3,
+        z3,
+        z3,
+        np.zeros(1),
+        z3,
+        np.ones(1),
+        z3,
+        np.zeros(1),
+    )
     for pre in (NO_PREFIX, np.concatenate([[1.0], np.zeros(6), np.eye(3).ravel(), [0, 0, 1]])):
         k.position_batch(z3, *args, pre)
         k.position_one(z3[0], *args, pre)
@@ -96,6 +107,15 @@ def warmup() -> float:
         k.orientation_batch(z3, np.array([[1.0, 0, 0, 0]]), *args, pre)
         k.pose_one(z3[0], np.array([1.0, 0, 0, 0]), *args, pre)
     k.ta_objective(np.ones(9), np.ones((4, 3)), np.ones((4, 3)), 1e-12)
-    k.ta_minimize(np.ones(9), np.zeros(9), 2 * np.ones(9), np.ones((4, 3)), np.ones((4, 3)),
-                  1e-12, 2, 1e-10, 1e-13)
+    k.ta_minimize(
+        np.ones(9),
+        np.zeros(9),
+        2 * np.ones(9),
+        np.ones((4, 3)),
+        np.ones((4, 3)),
+        1e-12,
+        2,
+        1e-10,
+        1e-13,
+    )
     return time.perf_counter() - t0

@@ -115,9 +115,7 @@ def _prefix_jac(p, pre, J):
         T[2, 2] = 1.0
     for i in range(3):
         for j in range(3):
-            J[i, j] = (
-                pre[7 + 3 * i] * T[0, j] + pre[8 + 3 * i] * T[1, j] + pre[9 + 3 * i] * T[2, j]
-            )
+            J[i, j] = pre[7 + 3 * i] * T[0, j] + pre[8 + 3 * i] * T[1, j] + pre[9 + 3 * i] * T[2, j]
 
 
 @njit(cache=True)
@@ -299,8 +297,9 @@ def jacobian_batch(
 
 
 @njit(cache=True)
-def _pose_into(p, q, x, qo, kind, centre, rho, vec, origin, axis, angle, o_centre, o_rho,
-               o_axis, o_angle, pre):
+def _pose_into(
+    p, q, x, qo, kind, centre, rho, vec, origin, axis, angle, o_centre, o_rho, o_axis, o_angle, pre
+):
     if pre.shape[0] > 0:
         _prefix_point(p, pre, x)
     else:
@@ -327,8 +326,24 @@ def orientation_batch(
     x = np.empty(3)
     qo = np.empty(4)
     for i in range(n):
-        _pose_into(P[i], Q[i], x, qo, kind, centre, rho, vec, origin, axis, angle, o_centre,
-                   o_rho, o_axis, o_angle, pre)
+        _pose_into(
+            P[i],
+            Q[i],
+            x,
+            qo,
+            kind,
+            centre,
+            rho,
+            vec,
+            origin,
+            axis,
+            angle,
+            o_centre,
+            o_rho,
+            o_axis,
+            o_angle,
+            pre,
+        )
         for a in range(4):
             out[i, a] = qo[a]
     return out
@@ -340,8 +355,24 @@ def pose_one(
 ):
     x = np.empty(3)
     qo = np.empty(4)
-    _pose_into(p, q, x, qo, kind, centre, rho, vec, origin, axis, angle, o_centre, o_rho,
-               o_axis, o_angle, pre)
+    _pose_into(
+        p,
+        q,
+        x,
+        qo,
+        kind,
+        centre,
+        rho,
+        vec,
+        origin,
+        axis,
+        angle,
+        o_centre,
+        o_rho,
+        o_axis,
+        o_angle,
+        pre,
+    )
     if qo[0] < 0.0:
         for a in range(4):
             qo[a] = -qo[a]

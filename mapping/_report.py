@@ -31,7 +31,9 @@ def measured_report(
     """Errors of the map at its keypoints; `converged=None` means "within the tolerances"."""
     P = m._position(m.src)
     if not np.isfinite(P).all():
-        raise MappingError(f"src: method {method!r} produced NaN at the keypoints (degenerate input)")
+        raise MappingError(
+            f"src: method {method!r} produced NaN at the keypoints (degenerate input)"
+        )
     err = np.linalg.norm(P - dst, axis=1)
     o_mean = o_max = None
     o_err = None
@@ -60,7 +62,11 @@ def measured_report(
 
 def step_map_report(m, method, res, dst, src_wxyz, dst_wxyz, tol_m, tol_rad, t0, details):
     return measured_report(
-        m, method, dst, src_wxyz, dst_wxyz,
+        m,
+        method,
+        dst,
+        src_wxyz,
+        dst_wxyz,
         iterations=m.steps.n_position,
         converged=res.converged,
         tol_m=tol_m,

@@ -6,7 +6,6 @@ import importlib
 from collections.abc import Callable
 from typing import Any
 
-
 from mapping import validate
 from mapping.base import Map
 from mapping.errors import MappingError
@@ -65,7 +64,10 @@ def fit(
     validate.min_keypoints(method, s.shape[0], int(getattr(module, "MIN_KEYPOINTS", 1)))
     # every method gets its own copies
     return func(
-        s.copy(), d.copy(), None if sq is None else sq.copy(), None if dq is None else dq.copy(),
+        s.copy(),
+        d.copy(),
+        None if sq is None else sq.copy(),
+        None if dq is None else dq.copy(),
         **options,
     )
 
@@ -75,5 +77,3 @@ def fitter(method: str) -> Callable[..., Map]:
     if method not in _FITTERS:
         raise MappingError(f"method: unknown method {method!r}")
     return _load(method)[0]
-
-

@@ -99,9 +99,7 @@ class Map:
     #: damped Newton settings of inverse_position
     inverse_tol_m: ClassVar[float] = 1e-9
 
-    def __init__(
-        self, *, method: str, src: np.ndarray, dst: np.ndarray, report: FitReport
-    ) -> None:
+    def __init__(self, *, method: str, src: np.ndarray, dst: np.ndarray, report: FitReport) -> None:
         self.method = method
         self.src = np.array(src, dtype=float)
         self.dst = np.array(dst, dtype=float)
@@ -189,7 +187,9 @@ class Map:
         out = np.einsum("nij,nj->ni", self._jacobian(P), V)
         return out[0] if single else out
 
-    def inverse_position(self, p_hat: Any, *, p0: Any = None, max_iterations: int = 100) -> np.ndarray:
+    def inverse_position(
+        self, p_hat: Any, *, p0: Any = None, max_iterations: int = 100
+    ) -> np.ndarray:
         """The primary position(s) mapped to `p_hat` (damped Newton on the analytic Jacobian).
 
         Converges to `inverse_tol_m` (1e-9 m) in the follower space; raises `MappingError`
@@ -199,7 +199,7 @@ class Map:
         if p0 is None:
             X = self._initial_inverse_guess(Y)
         else:
-            X, single0 = validate.as_points("p0", p0)
+            X, _ = validate.as_points("p0", p0)
             if X.shape != Y.shape:
                 raise MappingError(f"p0: shape {np.shape(p0)} does not match p_hat's")
             X = X.copy()
@@ -280,9 +280,7 @@ def _newton_inverse(
                 break
             t[worse] *= 0.5
             newX[worse] = Xa[worse] + t[worse, None] * step[worse]
-            newE[worse] = np.linalg.norm(
-                m._position(newX[worse]) - Y[active_next][worse], axis=1
-            )
+            newE[worse] = np.linalg.norm(m._position(newX[worse]) - Y[active_next][worse], axis=1)
         X[active_next] = newX
         active = active_next
     F = m._position(X[active]) - Y[active]

@@ -53,15 +53,35 @@ def fit_diff(
         tol_m, max_iterations, mu, tol_rad, backtrack
     )
     res = compose(
-        src, dst, src_wxyz, dst_wxyz, tol_m=tol_m, max_iterations=max_iterations, mu=mu,
-        rotation=False, tol_rad=tol_rad, backtrack=backtrack,
+        src,
+        dst,
+        src_wxyz,
+        dst_wxyz,
+        tol_m=tol_m,
+        max_iterations=max_iterations,
+        mu=mu,
+        rotation=False,
+        tol_rad=tol_rad,
+        backtrack=backtrack,
     )
     m = StepMap(
-        method="diff", src=src, dst=dst, report=None, steps=res.steps,
+        method="diff",
+        src=src,
+        dst=dst,
+        report=None,
+        steps=res.steps,
         has_orientation=src_wxyz is not None,
     )
     m.report = step_map_report(
-        m, "diff", res, dst, src_wxyz, dst_wxyz, tol_m, tol_rad, t0,
+        m,
+        "diff",
+        res,
+        dst,
+        src_wxyz,
+        dst_wxyz,
+        tol_m,
+        tol_rad,
+        t0,
         details={"mu": mu, "backtracked_steps": res.n_backtracked},
     )
     return m

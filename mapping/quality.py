@@ -111,8 +111,20 @@ def quality(m: Map, lo: Any, hi: Any, spacing: float = 0.02) -> Quality:
     if n_bad == pts.shape[0]:
         nan = math.nan
         lb = lipschitz_lower_bound(m.src, m.dst)
-        return Quality(nan, nan, nan, nan, True, False, lb, nan, int(pts.shape[0]), n_bad,
-                       (nan,) * 3, (nan,) * 3)
+        return Quality(
+            nan,
+            nan,
+            nan,
+            nan,
+            True,
+            False,
+            lb,
+            nan,
+            int(pts.shape[0]),
+            n_bad,
+            (nan,) * 3,
+            (nan,) * 3,
+        )
     ng = np.where(bad, -np.inf, norms)
     dmin = np.where(bad, np.inf, dets)
     dmax = np.where(bad, -np.inf, dets)

@@ -45,17 +45,40 @@ def fit_rdiff(
     )
     center = validate.choice("center", center, CENTERS)
     res = compose(
-        src, dst, src_wxyz, dst_wxyz, tol_m=tol_m, max_iterations=max_iterations, mu=mu,
-        rotation=True, center=center, tol_rad=tol_rad, backtrack=backtrack,
+        src,
+        dst,
+        src_wxyz,
+        dst_wxyz,
+        tol_m=tol_m,
+        max_iterations=max_iterations,
+        mu=mu,
+        rotation=True,
+        center=center,
+        tol_rad=tol_rad,
+        backtrack=backtrack,
     )
     m = StepMap(
-        method="rdiff", src=src, dst=dst, report=None, steps=res.steps,
+        method="rdiff",
+        src=src,
+        dst=dst,
+        report=None,
+        steps=res.steps,
         has_orientation=src_wxyz is not None,
     )
     m.report = step_map_report(
-        m, "rdiff", res, dst, src_wxyz, dst_wxyz, tol_m, tol_rad, t0,
+        m,
+        "rdiff",
+        res,
+        dst,
+        src_wxyz,
+        dst_wxyz,
+        tol_m,
+        tol_rad,
+        t0,
         details={
-            "mu": mu, "center": center, "rotation_steps": res.n_rotation,
+            "mu": mu,
+            "center": center,
+            "rotation_steps": res.n_rotation,
             "backtracked_steps": res.n_backtracked,
         },
     )

@@ -57,9 +57,7 @@ def _drot(R: np.ndarray, axis: int) -> np.ndarray:
 
 def matrix(A: np.ndarray) -> np.ndarray:
     """`R_scaling R_shear R_rotation` of the continuous parameters A (9,)."""
-    return (
-        np.diag(A[:3]) @ shear(A[3], A[4], A[5]) @ rot_z(A[8]) @ rot_y(A[7]) @ rot_x(A[6])
-    )
+    return np.diag(A[:3]) @ shear(A[3], A[4], A[5]) @ rot_z(A[8]) @ rot_y(A[7]) @ rot_x(A[6])
 
 
 def _objective(A: np.ndarray, W: np.ndarray, G: np.ndarray) -> tuple[float, np.ndarray]:
@@ -105,8 +103,14 @@ def _kabsch(W: np.ndarray, G: np.ndarray) -> np.ndarray:
 
 
 def fit_twisted_affine(
-    P: np.ndarray, G: np.ndarray, *, twist_mode: str, rho_sig: float, reflections: bool,
-    maxiter: int = 200, optimizer: str = "auto",
+    P: np.ndarray,
+    G: np.ndarray,
+    *,
+    twist_mode: str,
+    rho_sig: float,
+    reflections: bool,
+    maxiter: int = 200,
+    optimizer: str = "auto",
 ) -> tuple[TwistedAffine, float, dict]:
     """Algorithm 2: the best twisted affine prefix over the discrete candidates."""
     p_bar = P.mean(axis=0)
@@ -135,8 +139,13 @@ def fit_twisted_affine(
                     )
                 else:
                     res = minimize(
-                        _objective, A0, args=(W, Gc), jac=True, method="L-BFGS-B",
-                        bounds=_BOUNDS, options={"maxiter": maxiter, "ftol": 1e-12, "gtol": 1e-10},
+                        _objective,
+                        A0,
+                        args=(W, Gc),
+                        jac=True,
+                        method="L-BFGS-B",
+                        bounds=_BOUNDS,
+                        options={"maxiter": maxiter, "ftol": 1e-12, "gtol": 1e-10},
                     )
                     x, f, nfev = res.x, res.fun, res.nfev
                 n_eval += int(nfev)
@@ -146,8 +155,14 @@ def fit_twisted_affine(
     f, (A, r, phi0, theta0) = best
     M = matrix(A) @ np.diag(r)
     table1 = {
-        "a": A[:3].tolist(), "s": A[3:6].tolist(), "phi": float(A[6]), "theta": float(A[7]),
-        "psi": float(A[8]), "r": list(r), "phi_t0": phi0, "theta_t0": theta0,
+        "a": A[:3].tolist(),
+        "s": A[3:6].tolist(),
+        "phi": float(A[6]),
+        "theta": float(A[7]),
+        "psi": float(A[8]),
+        "r": list(r),
+        "phi_t0": phi0,
+        "theta_t0": theta0,
         "t": (g_bar - p_bar).tolist(),
     }
     prefix = TwistedAffine(M, p_bar, g_bar, twist_mode, phi0, theta0, rho_sig, params=table1)
@@ -185,22 +200,49 @@ def fit_tadiff(
     )
     P1 = prefix.position(src)
     res = compose(
-        P1, dst, src_wxyz, dst_wxyz, tol_m=tol_m, max_iterations=max_iterations, mu=mu,
-        rotation=False, tol_rad=tol_rad, backtrack=backtrack,
+        P1,
+        dst,
+        src_wxyz,
+        dst_wxyz,
+        tol_m=tol_m,
+        max_iterations=max_iterations,
+        mu=mu,
+        rotation=False,
+        tol_rad=tol_rad,
+        backtrack=backtrack,
     )
     m = StepMap(
-        method="tadiff", src=src, dst=dst, report=None, steps=res.steps, prefix=prefix,
+        method="tadiff",
+        src=src,
+        dst=dst,
+        report=None,
+        steps=res.steps,
+        prefix=prefix,
         has_orientation=src_wxyz is not None,
     )
     m.report = measured_report(
-        m, "tadiff", dst, src_wxyz, dst_wxyz,
-        iterations=m.steps.n_position, converged=res.converged, tol_m=tol_m, tol_rad=tol_rad,
-        t0=t0, orientation_iterations=m.steps.n_orientation, message=res.message,
+        m,
+        "tadiff",
+        dst,
+        src_wxyz,
+        dst_wxyz,
+        iterations=m.steps.n_position,
+        converged=res.converged,
+        tol_m=tol_m,
+        tol_rad=tol_rad,
+        t0=t0,
+        orientation_iterations=m.steps.n_orientation,
+        message=res.message,
         details={
-            "mu": mu, "twist": twist_mode, "rho_sig": rho_sig, "reflections": reflections,
-            "twisted_affine_error_m": f_ta, "twisted_affine": prefix.params,
+            "mu": mu,
+            "twist": twist_mode,
+            "rho_sig": rho_sig,
+            "reflections": reflections,
+            "twisted_affine_error_m": f_ta,
+            "twisted_affine": prefix.params,
             "orientation_reversing": bool(np.linalg.det(prefix.M) < 0),
-            "error_history_m": [float(x) for x in res.history_m], **info,
+            "error_history_m": [float(x) for x in res.history_m],
+            **info,
         },
     )
     return m

@@ -144,8 +144,9 @@ class TwistedAffine:
         self.theta0 = float(theta0)
         self.rho_sig = float(rho_sig)
         self.params = dict(params or {})
-        vals = np.concatenate([self.M.ravel(), self.p_bar, self.g_bar,
-                               [self.phi0, self.theta0, self.rho_sig]])
+        vals = np.concatenate(
+            [self.M.ravel(), self.p_bar, self.g_bar, [self.phi0, self.theta0, self.rho_sig]]
+        )
         if not np.isfinite(vals).all():
             raise MappingError("params: non-finite twisted affine parameters")
 
@@ -164,8 +165,13 @@ class TwistedAffine:
     def packed(self) -> np.ndarray:
         """Flat parameters for the compiled kernels: mode, p_bar, g_bar, M, phi0, theta0, rho."""
         return np.concatenate(
-            [[float(_MODE[self.mode])], self.p_bar, self.g_bar, self.M.ravel(),
-             [self.phi0, self.theta0, self.rho_sig]]
+            [
+                [float(_MODE[self.mode])],
+                self.p_bar,
+                self.g_bar,
+                self.M.ravel(),
+                [self.phi0, self.theta0, self.rho_sig],
+            ]
         )
 
     def to_params(self) -> dict[str, Any]:
@@ -183,7 +189,15 @@ class TwistedAffine:
     @classmethod
     def from_params(cls, d: Mapping[str, Any]) -> TwistedAffine:
         try:
-            return cls(d["M"], d["p_bar"], d["g_bar"], d["twist"], d["phi_t0"], d["theta_t0"],
-                       d["rho_sig"], d.get("table1"))
+            return cls(
+                d["M"],
+                d["p_bar"],
+                d["g_bar"],
+                d["twist"],
+                d["phi_t0"],
+                d["theta_t0"],
+                d["rho_sig"],
+                d.get("table1"),
+            )
         except (KeyError, TypeError, ValueError) as exc:
             raise MappingError(f"params: malformed twisted affine prefix ({exc})") from None

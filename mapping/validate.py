@@ -23,7 +23,9 @@ def _as_float(name: str, value: Any) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
-        raise MappingError(f"{name}: expected an array of numbers, got {type(value).__name__}") from None
+        raise MappingError(
+            f"{name}: expected an array of numbers, got {type(value).__name__}"
+        ) from None
     return arr
 
 
@@ -67,7 +69,9 @@ def as_quats(name: str, value: Any, n: int | None = None) -> tuple[np.ndarray, b
     norms = np.linalg.norm(arr, axis=1)
     bad = np.flatnonzero(norms < ZERO_QUAT_TOL)
     if bad.size:
-        raise MappingError(f"{name}: zero quaternion at row {int(bad[0])} (wxyz must be a rotation)")
+        raise MappingError(
+            f"{name}: zero quaternion at row {int(bad[0])} (wxyz must be a rotation)"
+        )
     if n is not None and arr.shape[0] != n and not single:
         raise MappingError(f"{name}: expected {n} rows to match the positions, got {arr.shape[0]}")
     return arr / norms[:, None], single
@@ -138,7 +142,9 @@ def check_options(method: str, func: Callable[..., Any], options: Mapping[str, A
         )
 
 
-def positive(name: str, value: Any, *, upper: float | None = None, inclusive: bool = False) -> float:
+def positive(
+    name: str, value: Any, *, upper: float | None = None, inclusive: bool = False
+) -> float:
     """A finite float > 0 (and < upper, or <= upper with inclusive)."""
     try:
         v = float(value)
@@ -178,12 +184,12 @@ def flag(name: str, value: Any) -> bool:
 
 def choice(name: str, value: Any, choices: tuple[str, ...]) -> str:
     if value not in choices:
-        raise MappingError(f"{name}: expected one of {', '.join(map(repr, choices))}, got {value!r}")
+        raise MappingError(
+            f"{name}: expected one of {', '.join(map(repr, choices))}, got {value!r}"
+        )
     return str(value)
 
 
 def min_keypoints(method: str, k: int, minimum: int) -> None:
     if k < minimum:
-        raise MappingError(
-            f"src: method {method!r} needs at least {minimum} keypoints, got {k}"
-        )
+        raise MappingError(f"src: method {method!r} needs at least {minimum} keypoints, got {k}")
