@@ -5,9 +5,10 @@
 2. For every discrete candidate B of Table I (reflections r_x, r_y, r_z in {-1, 1} and twist
    angles phi_t0, theta_t0 in {0, pi}: 32 candidates, or 4 with `reflections=False`), the
    continuous parameters A (scaling a in [0.5, 2], shear s in [0, 1], rotation angles in
-   [-pi/2, pi/2]) minimise F_TA (eq. (13)) by L-BFGS-B with an analytic gradient (plain BFGS,
-   as the paper says, cannot keep Table I's ranges), started from the best rigid rotation of
-   the candidate's twisted points (clipped into the ranges) and from the identity.
+   [-pi/2, pi/2]) minimise F_TA (eq. (13)) by a bounded quasi-Newton method with an analytic
+   gradient: BFGS on box-free coordinates `A = c + r sin(z)` (plain BFGS, as the paper says,
+   cannot keep Table I's ranges), started from the best rigid rotation of the candidate's
+   twisted points (clipped into the ranges) and from the identity; compiled with numba.
 3. The best candidate's map is the prefix; DIFF compositions (Algorithm 1 with translation
    steps) then bring the keypoints within `tol_m`. `iterations` counts those compositions.
 """
@@ -19,7 +20,6 @@ import math
 import time
 
 import numpy as np
-from scipy.optimize import minimize
 
 from mapping import _kernels, validate
 from mapping._compose import compose
@@ -36,7 +36,6 @@ DEFAULT_RHO_SIG = 10.0
 
 _LO = np.array([0.5, 0.5, 0.5, 0.0, 0.0, 0.0, -np.pi / 2, -np.pi / 2, -np.pi / 2])
 _HI = np.array([2.0, 2.0, 2.0, 1.0, 1.0, 1.0, np.pi / 2, np.pi / 2, np.pi / 2])
-_BOUNDS = list(zip(_LO, _HI, strict=True))
 _EPS2 = 1e-12  # smoothing of |r| at r = 0 (1e-6 m)
 
 _E = [np.diag(v) for v in np.eye(3)]
@@ -102,6 +101,75 @@ def _kabsch(W: np.ndarray, G: np.ndarray) -> np.ndarray:
     return Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
 
 
+def minimize_box(
+    A0: np.ndarray,
+    W: np.ndarray,
+    G: np.ndarray,
+    *,
+    maxiter: int = 200,
+    gtol: float = 1e-10,
+    ftol: float = 1e-10,
+) -> tuple[np.ndarray, float, int]:
+    """Minimise F_TA within Table I's box: BFGS on z with A = c + r sin(z) (c, r the box centre
+    and half-width), so every iterate respects the ranges; A0 is moved 2 % inside the box (at a
+    bound dA/dz = 0 would hold a parameter there). The numpy twin of
+    `mapping._kernels_impl.ta_minimize` (same steps, same result)."""
+    n = A0.shape[0]
+    c = 0.5 * (_LO + _HI)
+    r = 0.5 * (_HI - _LO)
+    a = np.minimum(np.maximum(A0, _LO + 0.02 * (_HI - _LO)), _HI - 0.02 * (_HI - _LO))
+    z = np.arcsin(np.clip((a - c) / r, -1.0, 1.0))
+    f, gx = _objective(c + r * np.sin(z), W, G)
+    g = gx * r * np.cos(z)
+    nfev = 1
+    H = np.eye(n)
+    first = True
+    for _ in range(maxiter):
+        d = -(H @ g)
+        dg = float(d @ g)
+        if dg >= 0.0:
+            H = np.eye(n)
+            first = True
+            d = -g
+            dg = float(d @ g)
+        t = 1.0
+        if first:
+            dn = float(np.max(np.abs(d)))
+            if dn > 0.1:
+                t = 0.1 / dn
+        accepted = False
+        for _ls in range(40):
+            zn = z + t * d
+            fn, gxn = _objective(c + r * np.sin(zn), W, G)
+            nfev += 1
+            if fn <= f + 1e-4 * t * dg:
+                accepted = True
+                break
+            t *= 0.5
+        if not accepted:
+            break
+        gn = gxn * r * np.cos(zn)
+        s = zn - z
+        y = gn - g
+        sy = float(s @ y)
+        if sy > 1e-16:
+            if first:
+                H = np.eye(n) * (sy / float(y @ y))
+                first = False
+            Hy = H @ y
+            yHy = float(y @ Hy)
+            H = (
+                H
+                + (sy + yHy) * np.outer(s, s) / (sy * sy)
+                - (np.outer(Hy, s) + np.outer(s, Hy)) / sy
+            )
+        f_old = f
+        z, f, g = zn, fn, gn
+        if f_old - f <= ftol or float(np.max(np.abs(g))) < gtol:
+            break
+    return c + r * np.sin(z), float(f), nfev
+
+
 def fit_twisted_affine(
     P: np.ndarray,
     G: np.ndarray,
@@ -138,16 +206,7 @@ def fit_twisted_affine(
                         A0, _LO, _HI, W, Gc, _EPS2, maxiter, 1e-10, 1e-10
                     )
                 else:
-                    res = minimize(
-                        _objective,
-                        A0,
-                        args=(W, Gc),
-                        jac=True,
-                        method="L-BFGS-B",
-                        bounds=_BOUNDS,
-                        options={"maxiter": maxiter, "ftol": 1e-12, "gtol": 1e-10},
-                    )
-                    x, f, nfev = res.x, res.fun, res.nfev
+                    x, f, nfev = minimize_box(A0, W, Gc, maxiter=maxiter)
                 n_eval += int(nfev)
                 f = float(f)
                 if f < best[0]:
