@@ -87,6 +87,7 @@ python3 -c 'import sys; assert sys.version_info >= (3, 8)' || fail "python3 is n
 
 work=$(mktemp -d /tmp/replica-test-image.XXXXXX)
 containers=()
+building=""   # while buildah bud runs: the working containers that existed before it
 bg_pids=()    # process groups started here (setsid), stopped newest first on exit
 server_pid=""
 
@@ -117,6 +118,12 @@ cleanup() {
   set +e
   for ((i = ${#bg_pids[@]} - 1; i >= 0; i--)); do stop_bg "${bg_pids[i]}"; done
   for c in "${containers[@]}"; do buildah rm "$c" >/dev/null 2>&1; done
+  if [ -n "$building" ]; then
+    # An interrupted `buildah bud` leaves its working containers behind: drop the new ones.
+    for c in $(buildah containers -q 2>/dev/null); do
+      grep -qx "$c" <<< "$building" || buildah rm "$c" >/dev/null 2>&1
+    done
+  fi
   [ "$rm_image" = 1 ] && buildah rmi -f "$image" >/dev/null 2>&1
   rm -rf "$work"
   [ "$rc" = 0 ] || log "failed (exit $rc)"
@@ -171,9 +178,11 @@ mounts=()
 cache=(--layers)
 [ "$fresh" = 1 ] && cache+=(--no-cache)
 log "build: buildah bud -f docker/Dockerfile --build-arg BASE=$base_image"
+building="$(buildah containers -q)"$'\n'"-"  # "-": never empty
 buildah bud --isolation chroot "${cache[@]}" --format docker "${mounts[@]}" \
   --build-arg "BASE=$base_image" -f docker/Dockerfile -t "$image" "$repo" \
   > "$work/build.log" 2>&1 || { tail -n 40 "$work/build.log" >&2; fail "buildah bud"; }
+building=""
 t_build=$(since "$t0")
 size=$(podman image inspect --format '{{ .Size }}' "$image")
 log "build: ${t_build} s, image $((size / 1000000)) MB"

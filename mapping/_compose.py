@@ -273,7 +273,7 @@ def _rotation_candidate(P, G, mu, center):
     o = P.mean(axis=0) if center == "centroid" else np.zeros(3)
     U = P - o
     E = G - o
-    rvs = np.array([quat.rotation_between(U[k], E[k]) for k in range(P.shape[0])])
+    rvs = quat.rotations_between(U, E)
     ang = np.linalg.norm(rvs, axis=1)
     i = int(np.argmax(ang))
     th = float(ang[i])

@@ -22,8 +22,17 @@ _COMPILED: dict[str, Callable[..., Any]] = {}
 
 
 # -- evaluation -------------------------------------------------------------------------------
-def _step_disp(y0: float, y1: float, y2: float, C: np.ndarray, W: np.ndarray, s: int, c2: float,
-               want_jac: bool, D: np.ndarray) -> tuple[float, float, float]:
+def _step_disp(
+    y0: float,
+    y1: float,
+    y2: float,
+    C: np.ndarray,
+    W: np.ndarray,
+    s: int,
+    c2: float,
+    want_jac: bool,
+    D: np.ndarray,
+) -> tuple[float, float, float]:
     """Displacement of step s at y and (into D (3, 3), when want_jac) its Jacobian."""
     d0 = 0.0
     d1 = 0.0
@@ -61,8 +70,16 @@ def _step_disp(y0: float, y1: float, y2: float, C: np.ndarray, W: np.ndarray, s:
     return d0, d1, d2
 
 
-def _swirl(y0: float, y1: float, y2: float, Sw: np.ndarray, j: int, sign: float,
-           want_jac: bool, D: np.ndarray) -> tuple[float, float, float]:
+def _swirl(
+    y0: float,
+    y1: float,
+    y2: float,
+    Sw: np.ndarray,
+    j: int,
+    sign: float,
+    want_jac: bool,
+    D: np.ndarray,
+) -> tuple[float, float, float]:
     """Swirl j: y -> o + R(sign theta(r), w) (y - o), r = |y - o|, theta(r) = theta0
     exp(-c2s (r^2 - r0^2)); into D its Jacobian R + (w x R e) (x) grad(theta) (det = 1).
 
@@ -113,9 +130,18 @@ def _swirl(y0: float, y1: float, y2: float, Sw: np.ndarray, j: int, sign: float,
     return Sw[j, 0] + r0, Sw[j, 1] + r1, Sw[j, 2] + r2
 
 
-def eval_points(X: np.ndarray, A: np.ndarray, b: np.ndarray, Sw: np.ndarray, C: np.ndarray,
-                W: np.ndarray, c2: np.ndarray, want_jac: bool, Y: np.ndarray,
-                J: np.ndarray) -> None:
+def eval_points(
+    X: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    Sw: np.ndarray,
+    C: np.ndarray,
+    W: np.ndarray,
+    c2: np.ndarray,
+    want_jac: bool,
+    Y: np.ndarray,
+    J: np.ndarray,
+) -> None:
     """Positions Y (N, 3) and, when want_jac, Jacobians J (N, 3, 3) of X (N, 3):
     affine, then the swirls Sw (n, 9), then the steps."""
     S = C.shape[0]
@@ -148,7 +174,9 @@ def eval_points(X: np.ndarray, A: np.ndarray, b: np.ndarray, Sw: np.ndarray, C: 
                 # M <- (I + D) M
                 for a in range(3):
                     for c in range(3):
-                        T[a, c] = M[a, c] + D[a, 0] * M[0, c] + D[a, 1] * M[1, c] + D[a, 2] * M[2, c]
+                        T[a, c] = (
+                            M[a, c] + D[a, 0] * M[0, c] + D[a, 1] * M[1, c] + D[a, 2] * M[2, c]
+                        )
                 for a in range(3):
                     for c in range(3):
                         M[a, c] = T[a, c]
@@ -164,8 +192,15 @@ def eval_points(X: np.ndarray, A: np.ndarray, b: np.ndarray, Sw: np.ndarray, C: 
                     J[n, a, c] = M[a, c]
 
 
-def max_gradient(X: np.ndarray, A: np.ndarray, b: np.ndarray, Sw: np.ndarray, C: np.ndarray,
-                 W: np.ndarray, c2: np.ndarray) -> float:
+def max_gradient(
+    X: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    Sw: np.ndarray,
+    C: np.ndarray,
+    W: np.ndarray,
+    c2: np.ndarray,
+) -> float:
     """The largest Jacobian spectral norm of the map over the points X (N, 3)."""
     n = X.shape[0]
     Y = np.empty((n, 3))
@@ -196,8 +231,15 @@ def eval_rotvec(X: np.ndarray, P: np.ndarray, Om: np.ndarray, c2: float, out: np
         out[n, 2] = r2
 
 
-def eval_orientation(X: np.ndarray, Q: np.ndarray, P: np.ndarray, Om: np.ndarray, c2: float,
-                     q0: np.ndarray, out: np.ndarray) -> None:
+def eval_orientation(
+    X: np.ndarray,
+    Q: np.ndarray,
+    P: np.ndarray,
+    Om: np.ndarray,
+    c2: float,
+    q0: np.ndarray,
+    out: np.ndarray,
+) -> None:
     """Orientations out (N, 4) = exp(omega(x)) (x) q0 (x) Q[n] (wxyz, Hamilton)."""
     R = np.zeros((X.shape[0], 3))
     eval_rotvec(X, P, Om, c2, R)
@@ -226,9 +268,22 @@ def eval_orientation(X: np.ndarray, Q: np.ndarray, P: np.ndarray, Om: np.ndarray
         out[n, 3] = oz / nrm
 
 
-def pose_one(p: np.ndarray, q: np.ndarray, A: np.ndarray, b: np.ndarray, Sw: np.ndarray,
-             C: np.ndarray, W: np.ndarray, c2: np.ndarray, P: np.ndarray, Om: np.ndarray, c2o: float,
-             q0: np.ndarray, has_ori: bool, out: np.ndarray) -> bool:
+def pose_one(
+    p: np.ndarray,
+    q: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    Sw: np.ndarray,
+    C: np.ndarray,
+    W: np.ndarray,
+    c2: np.ndarray,
+    P: np.ndarray,
+    Om: np.ndarray,
+    c2o: float,
+    q0: np.ndarray,
+    has_ori: bool,
+    out: np.ndarray,
+) -> bool:
     """One pose: out[:3] = position, out[3:] = orientation (w >= 0) of p (3,), q (4,).
 
     Returns False (out untouched) when p or q is not finite or q is (nearly) zero, so that
@@ -261,9 +316,18 @@ def pose_one(p: np.ndarray, q: np.ndarray, A: np.ndarray, b: np.ndarray, Sw: np.
     return True
 
 
-def invert_points(Y: np.ndarray, Ainv: np.ndarray, b: np.ndarray, Sw: np.ndarray,
-                  C: np.ndarray, W: np.ndarray, c2: np.ndarray, tol: float, max_iter: int,
-                  X: np.ndarray) -> int:
+def invert_points(
+    Y: np.ndarray,
+    Ainv: np.ndarray,
+    b: np.ndarray,
+    Sw: np.ndarray,
+    C: np.ndarray,
+    W: np.ndarray,
+    c2: np.ndarray,
+    tol: float,
+    max_iter: int,
+    X: np.ndarray,
+) -> int:
     """Preimages X (N, 3) of Y (N, 3), undoing the steps in reverse order.
 
     Each step y = x + d(x) has Lip(d) < 1 (the certificate), so x = y - d(x) is a contraction
@@ -358,8 +422,11 @@ def sym_eigmax(a00: float, a11: float, a22: float, a01: float, a02: float, a12: 
         b22 = a22 - q
         p2 = b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * p1
         p = math.sqrt(p2 / 6.0)
-        detb = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02)
-                + a02 * (a01 * a12 - b11 * a02))
+        detb = (
+            b00 * (b11 * b22 - a12 * a12)
+            - a01 * (a01 * b22 - a12 * a02)
+            + a02 * (a01 * a12 - b11 * a02)
+        )
         r = detb / (2.0 * p * p * p)
         r = min(1.0, max(-1.0, r))
         lam = q + 2.0 * p * math.cos(math.acos(r) / 3.0)
@@ -403,9 +470,21 @@ def _fourth_envelope(r: float, sigma: float) -> float:
     return math.exp(-0.5 * u2) * (u2 * u2 + 6.0 * u2 + 3.0) / (sigma * sigma * sigma * sigma)
 
 
-def _box_bound(cx: float, cy: float, cz: float, hx: float, hy: float, hz: float,
-               C: np.ndarray, W: np.ndarray, wn: np.ndarray, sigma: float,
-               D: np.ndarray, T: np.ndarray, T3: np.ndarray) -> tuple[float, float]:
+def _box_bound(
+    cx: float,
+    cy: float,
+    cz: float,
+    hx: float,
+    hy: float,
+    hz: float,
+    C: np.ndarray,
+    W: np.ndarray,
+    wn: np.ndarray,
+    sigma: float,
+    D: np.ndarray,
+    T: np.ndarray,
+    T3: np.ndarray,
+) -> tuple[float, float]:
     """(||Dd(centre)||_2, an upper bound of ||Dd|| over the box) by Taylor's theorem.
 
     For x = centre + h in the box: Dd(x) = Dd(c) + D2d(c)[h] + D3d(c)[h, h] / 2 + R with
@@ -533,18 +612,35 @@ def _box_bound(cx: float, cy: float, cz: float, hx: float, hy: float, hz: float,
     f3 = 0.0
     for a in range(3):
         f3 += T3[a, 0] ** 2 + T3[a, 6] ** 2 + T3[a, 9] ** 2
-        f3 += 3.0 * (T3[a, 1] ** 2 + T3[a, 2] ** 2 + T3[a, 3] ** 2 + T3[a, 5] ** 2
-                     + T3[a, 7] ** 2 + T3[a, 8] ** 2)
+        f3 += 3.0 * (
+            T3[a, 1] ** 2
+            + T3[a, 2] ** 2
+            + T3[a, 3] ** 2
+            + T3[a, 5] ** 2
+            + T3[a, 7] ** 2
+            + T3[a, 8] ** 2
+        )
         f3 += 6.0 * T3[a, 4] ** 2
-    taylor = (val + rad * math.sqrt(tf) * (1.0 + 1e-12)
-              + 0.5 * rad * rad * math.sqrt(f3) * (1.0 + 1e-12) + rad * rad * rad * h3 / 6.0)
+    taylor = (
+        val
+        + rad * math.sqrt(tf) * (1.0 + 1e-12)
+        + 0.5 * rad * rad * math.sqrt(f3) * (1.0 + 1e-12)
+        + rad * rad * rad * h3 / 6.0
+    )
     # `val` leaves out the far centres (at most `far`): a lower bound only up to `far`, which
     # is harmless (lower bounds only decide which boxes to split, never the result)
     return val, (min(taylor, z0) + far) * (1.0 + 1e-12)
 
 
-def _seed_lower(C: np.ndarray, W: np.ndarray, wn: np.ndarray, sigma: float, D: np.ndarray,
-                T: np.ndarray, T3: np.ndarray) -> float:
+def _seed_lower(
+    C: np.ndarray,
+    W: np.ndarray,
+    wn: np.ndarray,
+    sigma: float,
+    D: np.ndarray,
+    T: np.ndarray,
+    T3: np.ndarray,
+) -> float:
     """max ||Dd|| over each centre and the sphere of radius sigma around it (where one
     kernel's gradient peaks) in 26 directions: a good lower bound early prunes most boxes."""
     lower = 0.0
@@ -555,8 +651,21 @@ def _seed_lower(C: np.ndarray, W: np.ndarray, wn: np.ndarray, sigma: float, D: n
                 for c in range(-1, 2):
                     r = math.sqrt(a * a + b * b + c * c)
                     f = sigma / r if r > 0 else 0.0
-                    v, _ = _box_bound(C[i, 0] + a * f, C[i, 1] + b * f, C[i, 2] + c * f,
-                                      0.0, 0.0, 0.0, C, W, wn, sigma, D, T, T3)
+                    v, _ = _box_bound(
+                        C[i, 0] + a * f,
+                        C[i, 1] + b * f,
+                        C[i, 2] + c * f,
+                        0.0,
+                        0.0,
+                        0.0,
+                        C,
+                        W,
+                        wn,
+                        sigma,
+                        D,
+                        T,
+                        T3,
+                    )
                     lower = max(lower, v)
     return lower
 
@@ -574,8 +683,17 @@ def lipschitz_sample(C: np.ndarray, W: np.ndarray, sigma: float) -> float:
                 for c in range(-1, 2):
                     r = math.sqrt(a * a + b * b + c * c)
                     f = sigma / r if r > 0 else 0.0
-                    _step_disp(C[i, 0] + a * f, C[i, 1] + b * f, C[i, 2] + c * f,
-                               C.reshape(1, K, 3), W.reshape(1, K, 3), 0, c2, True, D)
+                    _step_disp(
+                        C[i, 0] + a * f,
+                        C[i, 1] + b * f,
+                        C[i, 2] + c * f,
+                        C.reshape(1, K, 3),
+                        W.reshape(1, K, 3),
+                        0,
+                        c2,
+                        True,
+                        D,
+                    )
                     best = max(best, spectral_norm3(D))
     return best
 
@@ -614,8 +732,9 @@ def chol_solve(A: np.ndarray, R: np.ndarray, X: np.ndarray) -> float:
     return pmin
 
 
-def lipschitz_bound(C: np.ndarray, W: np.ndarray, sigma: float, rel_tol: float,
-                    enough: float, max_boxes: int) -> tuple[float, float, int]:
+def lipschitz_bound(
+    C: np.ndarray, W: np.ndarray, sigma: float, rel_tol: float, enough: float, max_boxes: int
+) -> tuple[float, float, int]:
     """A certified upper bound of Lip(d) = sup_x ||Dd(x)||_2 over all of R^3.
 
     d(x) = sum_i W[i] exp(-|x - C[i]|^2 / (2 sigma^2)). Branch and bound over boxes covering
@@ -666,9 +785,9 @@ def lipschitz_bound(C: np.ndarray, W: np.ndarray, sigma: float, rel_tol: float,
     ext1 = hi1 - lo1 + 2.0 * m * sigma
     ext2 = hi2 - lo2 + 2.0 * m * sigma
     side = 3.0 * sigma
-    n0 = max(1, int(math.ceil(ext0 / side)))
-    n1 = max(1, int(math.ceil(ext1 / side)))
-    n2 = max(1, int(math.ceil(ext2 / side)))
+    n0 = max(1, math.ceil(ext0 / side))
+    n1 = max(1, math.ceil(ext1 / side))
+    n2 = max(1, math.ceil(ext2 / side))
     cap = max(max_boxes, 8 * n0 * n1 * n2 + 8)
     bx = np.empty((cap, 6))
     bu = np.empty(cap)
@@ -735,11 +854,26 @@ def lipschitz_bound(C: np.ndarray, W: np.ndarray, sigma: float, rel_tol: float,
 
 
 _NAMES = (
-    "eval_points", "eval_orientation", "invert_points", "lipschitz_bound", "lipschitz_sample",
-    "max_gradient", "pose_one", "chol_solve",
+    "eval_points",
+    "eval_orientation",
+    "invert_points",
+    "lipschitz_bound",
+    "lipschitz_sample",
+    "max_gradient",
+    "pose_one",
+    "chol_solve",
 )
-_HELPERS = ("_step_disp", "_swirl", "eval_rotvec", "sym_eigmax", "spectral_norm3", "_third_envelope", "_fourth_envelope", "_box_bound",
-            "_seed_lower")
+_HELPERS = (
+    "_step_disp",
+    "_swirl",
+    "eval_rotvec",
+    "sym_eigmax",
+    "spectral_norm3",
+    "_third_envelope",
+    "_fourth_envelope",
+    "_box_bound",
+    "_seed_lower",
+)
 
 
 def kernels() -> dict[str, Callable[..., Any]]:

@@ -51,8 +51,8 @@ _MAX_LOOSENESS = 3.0
 _MAX_CERTIFIED_TRIES = 3
 #: two keypoints whose straight paths come closer than this share of their distance "cross"
 _CROSSING = 0.3
-#: swirl width in units of the swirl's radius
-_SWIRL_WIDTH = 1.5
+#: swirl widths tried, in units of the swirl's radius
+_SWIRL_WIDTHS = (0.75, 1.0, 1.5, 2.5)
 _AFFINES = ("similarity", "rigid", "affine", "auto")
 
 
@@ -140,9 +140,7 @@ def make_certificate(
         step_lipschitz_seen=tuple(float(x) for x in seen),
         gradient_bound=float(sv[0] * gsw * np.prod(1.0 + L)),
         det_lower_bound=float(det * np.prod((1.0 - L) ** 3)),
-        inverse_gradient_bound=(
-            float(gsw / (sv[2] * np.prod(1.0 - L))) if sv[2] > 0 else math.inf
-        ),
+        inverse_gradient_bound=(float(gsw / (sv[2] * np.prod(1.0 - L))) if sv[2] > 0 else math.inf),
         lipschitz_rel_tol=float(rel_tol),
         swirl_gradient_bounds=tuple(sb),
     )
@@ -159,7 +157,11 @@ def swirl_numpy(
     c, s = np.cos(th)[:, None], np.sin(th)[:, None]
     RE = c * E + s * np.cross(w, E) + (1 - c) * (E @ w)[:, None] * w
     if J is not None:
-        R = c[..., None] * np.eye(3) + s[..., None] * quat.skew(w) + (1 - c)[..., None] * np.outer(w, w)
+        R = (
+            c[..., None] * np.eye(3)
+            + s[..., None] * quat.skew(w)
+            + (1 - c)[..., None] * np.outer(w, w)
+        )
         U = np.cross(w, RE)
         D = R + U[:, :, None] * ((-2.0 * c2s * th)[:, None] * E)[:, None, :]
         J = D @ J
@@ -286,8 +288,13 @@ class CertifiedMap(Map):
             return orientation_numpy(P, Q, cen, om, c2, q0)
         out = np.empty((P.shape[0], 4))
         _kc.kernels()["eval_orientation"](
-            np.ascontiguousarray(P, dtype=float), np.ascontiguousarray(Q, dtype=float),
-            cen, om, c2, q0, out,
+            np.ascontiguousarray(P, dtype=float),
+            np.ascontiguousarray(Q, dtype=float),
+            cen,
+            om,
+            c2,
+            q0,
+            out,
         )
         return out
 
@@ -299,8 +306,12 @@ class CertifiedMap(Map):
         """Mapped position and orientation (w >= 0) of one pose in one compiled call (the
         control loop's hot path), or of many (as `Map.pose`)."""
         if (
-            type(p) is np.ndarray and type(wxyz) is np.ndarray and p.shape == (3,)
-            and wxyz.shape == (4,) and p.dtype == np.float64 and wxyz.dtype == np.float64
+            type(p) is np.ndarray
+            and type(wxyz) is np.ndarray
+            and p.shape == (3,)
+            and wxyz.shape == (4,)
+            and p.dtype == np.float64
+            and wxyz.dtype == np.float64
             and _kernels.enabled()
         ):
             out = np.empty(7)
@@ -317,8 +328,19 @@ class CertifiedMap(Map):
                 cen, om, c2, q0 = np.zeros((0, 3)), np.zeros((0, 3)), 1.0, np.array([1.0, 0, 0, 0])
             else:
                 cen, om, c2, q0, _ = self._ori
-            args = (self.M, self.b, self.Sw, self.C, self.W, self.c2, cen, om, c2, q0,
-                    self._ori is not None)
+            args = (
+                self.M,
+                self.b,
+                self.Sw,
+                self.C,
+                self.W,
+                self.c2,
+                cen,
+                om,
+                c2,
+                q0,
+                self._ori is not None,
+            )
             self.__dict__["_pose_args_cache"] = args
             self.__dict__["_pose_kernel"] = _kc.kernels()["pose_one"]
         return args
@@ -349,13 +371,18 @@ class CertifiedMap(Map):
         validate.count("max_iterations", max_iterations, minimum=1)
         X = np.empty_like(Y)
         tol = 1e-13
-        if _kernels.enabled():
-            kern = _kc.kernels()
-        else:
-            kern = _kc.python_kernels()
+        kern = _kc.kernels() if _kernels.enabled() else _kc.python_kernels()
         failed = kern["invert_points"](
-            np.ascontiguousarray(Y), self.Minv, self.b, self.Sw, self.C, self.W, self.c2, tol,
-            int(max_iterations), X,
+            np.ascontiguousarray(Y),
+            self.Minv,
+            self.b,
+            self.Sw,
+            self.C,
+            self.W,
+            self.c2,
+            tol,
+            int(max_iterations),
+            X,
         )
         res = np.linalg.norm(self._position(X) - Y, axis=1)
         if failed or not (res <= self.inverse_tol_m).all():
@@ -368,7 +395,12 @@ class CertifiedMap(Map):
         ori = None
         if self._ori is not None:
             cen, om, _, q0, sig = self._ori
-            ori = {"centres": cen.tolist(), "rotvecs": om.tolist(), "sigma_m": sig, "q0": q0.tolist()}
+            ori = {
+                "centres": cen.tolist(),
+                "rotvecs": om.tolist(),
+                "sigma_m": sig,
+                "q0": q0.tolist(),
+            }
         return {
             "M": self.M.tolist(),
             "b": self.b.tolist(),
@@ -399,13 +431,32 @@ class CertifiedMap(Map):
         except (KeyError, TypeError, ValueError, np.linalg.LinAlgError) as exc:
             raise MappingError(f"d: malformed cdiff parameters ({exc})") from None
         if not cert.valid or not (
-            np.isfinite(m.M).all() and np.isfinite(m.W).all() and (m.sigma > 0).all()
+            np.isfinite(m.M).all()
+            and np.isfinite(m.W).all()
+            and (m.sigma > 0).all()
             and np.isfinite(m.Sw).all()
             and len(cert.swirl_gradient_bounds) == m.Sw.shape[0]
             and len(cert.step_lipschitz) == m.n_steps
         ):
             raise MappingError("d: the cdiff certificate or parameters are invalid")
         return m
+
+
+def warmup() -> float:
+    """Compile (or load from numba's on-disk cache) every cdiff kernel by fitting and
+    evaluating a small map; returns the seconds it took. Call it at start-up so that the
+    first fit or pose of a control loop never waits for the compiler."""
+    t0 = time.perf_counter()
+    if _kernels.enabled():
+        src = np.array([[0.0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1]])
+        dst = src[[1, 0, 2, 3]] + 0.01
+        q = np.array([[1.0, 0, 0, 0]] * 4)
+        m = fit_cdiff(src, dst, q, q)
+        m.pose(np.zeros(3), np.array([1.0, 0, 0, 0]))
+        m.inverse_position(m.position(src))
+        m.jacobian(src)
+        m.orientation(src, q)
+    return time.perf_counter() - t0
 
 
 # -- fitting ----------------------------------------------------------------------------------
@@ -511,7 +562,8 @@ def _fit_steps(
     K = P.shape[0]
     for _ in range(max_iterations + 1):
         R = G - Q
-        if np.sqrt((R**2).sum(1)).max() <= tol_m:
+        err = float(np.sqrt((R**2).sum(1)).max())
+        if err <= tol_m:
             out.converged = True
             break
         if len(out.sigma) == max_iterations or K < 2:
@@ -568,9 +620,32 @@ def _build(
     )
 
 
-def _uncrossing_swirls(
-    Q: np.ndarray, G: np.ndarray, width: float, max_swirls: int = 3
-) -> np.ndarray:
+def _best_swirl(Q: np.ndarray, G: np.ndarray, i: int, j: int) -> np.ndarray | None:
+    """The swirl about the midpoint of keypoints i and j that aligns their difference with
+    their goals' difference, choosing the remaining freedom (a turn psi about the difference
+    itself) and the width to leave the keypoints as close to their goals as possible."""
+    u = Q[i] - Q[j]
+    r0 = 0.5 * float(np.linalg.norm(u))
+    if r0 <= 0:
+        return None
+    q_min = quat.from_rotvec(quat.rotation_between(u, G[i] - G[j]))
+    uh = u / (2 * r0)
+    o = 0.5 * (Q[i] + Q[j])
+    best = None
+    for psi in np.linspace(0.0, 2 * np.pi, 12, endpoint=False):
+        rv = quat.to_rotvec(quat.mul(q_min, quat.from_rotvec(psi * uh)))
+        th0 = float(np.linalg.norm(rv))
+        if th0 < 1e-6:
+            continue
+        for width in _SWIRL_WIDTHS:
+            sw = np.concatenate([o, rv / th0, [th0, 0.5 / (width * r0) ** 2, r0 * r0]])
+            cost = float(((G - swirl_numpy(Q, None, sw)[0]) ** 2).sum())
+            if best is None or cost < best[0]:
+                best = (cost, sw)
+    return None if best is None else best[1]
+
+
+def _uncrossing_swirls(Q: np.ndarray, G: np.ndarray, max_swirls: int = 3) -> np.ndarray:
     """Swirls (n, 9) that keep keypoints from (nearly) colliding on their way to the goals.
 
     The steps move every keypoint along the straight line to its goal; when two lines nearly
@@ -579,7 +654,8 @@ def _uncrossing_swirls(
     worst such pair turns the sphere through both keypoints (radius r0) by the rotation that
     aligns their difference with their goals' difference; inner spheres turn more, outer
     ones less (theta(r) = theta0 exp(-(r^2 - r0^2) / (2 (width r0)^2))), every sphere rigidly,
-    so det J = 1 and the inverse is the opposite swirl. Up to max_swirls pairs, worst first.
+    so det J = 1 and the inverse is the opposite swirl (see `_best_swirl` for its axis and
+    width). Up to max_swirls pairs, worst first.
     """
     out = []
     for _ in range(max_swirls):
@@ -595,13 +671,9 @@ def _uncrossing_swirls(
         i, j = np.unravel_index(np.argmin(sev), sev.shape)
         if sev[i, j] >= _CROSSING:
             break
-        rv = quat.rotation_between(Q[i] - Q[j], G[i] - G[j])
-        th0 = float(np.linalg.norm(rv))
-        if th0 < 1e-6:
+        sw = _best_swirl(Q, G, i, j)
+        if sw is None:
             break
-        r0 = 0.5 * float(np.linalg.norm(Q[i] - Q[j]))
-        sw = np.concatenate([0.5 * (Q[i] + Q[j]), rv / th0,
-                             [th0, 0.5 / (width * r0) ** 2, r0 * r0]])
         Q = swirl_numpy(Q, None, sw)[0]
         out.append(sw)
     return np.array(out).reshape(-1, 9)
@@ -632,9 +704,7 @@ def _gradient_estimate(m: CertifiedMap, X: np.ndarray) -> float:
     return float(np.linalg.norm(J, 2, axis=(1, 2)).max())
 
 
-def _fit_orientation(
-    P: np.ndarray, sq: np.ndarray, dq: np.ndarray, width: float
-) -> dict[str, Any]:
+def _fit_orientation(P: np.ndarray, sq: np.ndarray, dq: np.ndarray, width: float) -> dict[str, Any]:
     """Psi's parameters: q0 = mean keypoint rotation, omega = RBF of what remains (exact)."""
     delta = quat.canonical(quat.mul(dq, quat.conj(sq)))  # (K, 4)
     # the chordal mean (Markley): the top eigenvector of sum q q^T is sign-invariant
@@ -649,7 +719,12 @@ def _fit_orientation(
         om = np.linalg.solve(np.exp(-D2 / (2.0 * sigma**2)), rv)
     else:
         om = rv
-    return {"centres": P.tolist(), "rotvecs": om.tolist(), "sigma_m": float(sigma), "q0": q0.tolist()}
+    return {
+        "centres": P.tolist(),
+        "rotvecs": om.tolist(),
+        "sigma_m": float(sigma),
+        "q0": q0.tolist(),
+    }
 
 
 def fit_cdiff(
@@ -726,8 +801,17 @@ def fit_cdiff(
     blank = FitReport("cdiff", 0.0, 0.0, (), 0, False, 0.0)
 
     def attempt(goal: np.ndarray, Mb: tuple[np.ndarray, ...], w: float, bound: Any):
-        st = _fit_steps(P, goal, *Mb, width=w, mu=mu, tol_m=tol_m,
-                        max_iterations=max_iterations, bound=bound, chol=kern["chol_solve"])
+        st = _fit_steps(
+            P,
+            goal,
+            *Mb,
+            width=w,
+            mu=mu,
+            tol_m=tol_m,
+            max_iterations=max_iterations,
+            bound=bound,
+            chol=kern["chol_solve"],
+        )
         m = _build(P, G, st, rel_tol, blank, ori)
         return m, st, _gradient_estimate(m, X)
 
@@ -739,11 +823,12 @@ def fit_cdiff(
         widths = tuple(w for w in widths if w <= 1.0)
     cands = []
     for name, (M0, b0) in affines:
-        Sw = _uncrossing_swirls(P @ M0.T + b0, G, _SWIRL_WIDTH) if P.shape[0] >= 3 else None
+        Sw = _uncrossing_swirls(P @ M0.T + b0, G) if P.shape[0] >= 3 else None
         for w in widths:
             cands.append((name, (M0, b0, np.zeros((0, 9))), w))
             if Sw is not None and Sw.shape[0]:
                 cands.append((name + "+swirl", (M0, b0, Sw), w))
+
     order = [0]
     if len(cands) > 1:
         ranked = []
@@ -778,11 +863,15 @@ def fit_cdiff(
         "certified_fits": tries,
     }
     message = ""
-    goal = G
     if limit is not None and (g_exact > limit or not st.converged):
-        m, st, goal, g_lim, blend = _limited(P, G, limit, Mb, w, attempt_certified)
-        details.update(limited=True, blend=blend, gradient_estimate=g_lim,
-                       exact_gradient_estimate=g_exact, affine=name)
+        m, st, _, g_lim, blend = _limited(P, G, limit, Mb, w, attempt_certified)
+        details.update(
+            limited=True,
+            blend=blend,
+            gradient_estimate=g_lim,
+            exact_gradient_estimate=g_exact,
+            affine=name,
+        )
         message = (
             f"an exact map would need a max gradient of about {g_exact:.3g} (estimated), above "
             f"max_gradient={limit:g}; returned the best map under the limit, which moves the "
@@ -798,16 +887,34 @@ def fit_cdiff(
             "for the best map under a limit, or raise max_iterations"
         )
     rep = measured_report(
-        m, "cdiff", G, sq, dq, iterations=m.n_steps,
-        converged=st.converged and not details["limited"], tol_m=math.inf, tol_rad=None, t0=t0,
-        message=message, details=details,
+        m,
+        "cdiff",
+        G,
+        sq,
+        dq,
+        iterations=m.n_steps,
+        converged=st.converged and not details["limited"],
+        tol_m=math.inf,
+        tol_rad=None,
+        t0=t0,
+        message=message,
+        details=details,
     )
     if rep.error_max_m > tol_m * 1.000001 and not details["limited"]:
         rep = dataclasses.replace(rep, converged=False)
     rep = dataclasses.replace(rep, certificate=m.certificate, fit_s=time.perf_counter() - t0)
     out = CertifiedMap(
-        method="cdiff", src=P, dst=G, report=rep, M=m.M, b=m.b, C=m.C, W=m.W,
-        sigma=m.sigma, orientation=ori, swirls=m.Sw,
+        method="cdiff",
+        src=P,
+        dst=G,
+        report=rep,
+        M=m.M,
+        b=m.b,
+        C=m.C,
+        W=m.W,
+        sigma=m.sigma,
+        orientation=ori,
+        swirls=m.Sw,
     )
     if not np.isfinite(out._position(P)).all():
         raise MappingError("src: cdiff produced a non-finite map (degenerate keypoints)")

@@ -84,12 +84,20 @@ def lipschitz_lower_bound(src: np.ndarray, dst: np.ndarray) -> float:
     return float(np.max(dg[iu] / dp[iu]))
 
 
+#: a Jacobian whose smallest singular value is below this share of its largest is singular
+#: (its determinant counts as 0: the map collapses a direction there)
+SINGULAR_RATIO = 1e-12
+
+
 def jacobian_stats(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Spectral norms and determinants of Jacobians (N, 3, 3)."""
+    """Spectral norms and determinants of Jacobians (N, 3, 3); numerically singular
+    Jacobians (`s_min <= SINGULAR_RATIO s_max`) get determinant 0."""
     finite = np.isfinite(J).all(axis=(1, 2))
     Jf = np.where(finite[:, None, None], J, 0.0)
-    norms = np.linalg.svd(Jf, compute_uv=False)[:, 0]
+    sv = np.linalg.svd(Jf, compute_uv=False)
+    norms = sv[:, 0].copy()
     dets = np.linalg.det(Jf)
+    dets[sv[:, 2] <= SINGULAR_RATIO * sv[:, 0]] = 0.0
     norms[~finite] = np.nan
     dets[~finite] = np.nan
     return norms, dets

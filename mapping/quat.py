@@ -142,3 +142,26 @@ def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
             perp = np.cross(a, [0.0, 1.0, 0.0])
         return np.pi * perp / np.linalg.norm(perp)
     return axis / s * angle
+
+
+def rotations_between(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Row-wise `rotation_between` (N, 3) -> (N, 3) rotation vectors."""
+    A = np.asarray(A, dtype=float)
+    B = np.asarray(B, dtype=float)
+    na = np.linalg.norm(A, axis=1)
+    nb = np.linalg.norm(B, axis=1)
+    out = np.zeros_like(A)
+    ok = (na >= _EPS) & (nb >= _EPS)
+    a = A[ok] / na[ok, None]
+    b = B[ok] / nb[ok, None]
+    axis = np.cross(a, b)
+    s = np.linalg.norm(axis, axis=1)
+    c = np.clip(np.einsum("ij,ij->i", a, b), -1.0, 1.0)
+    angle = np.arctan2(s, c)
+    res = np.zeros_like(a)
+    gen = s >= 1e-12
+    res[gen] = axis[gen] / s[gen, None] * angle[gen, None]
+    for i in np.flatnonzero(~gen):  # parallel or opposite: rare
+        res[i] = rotation_between(a[i], b[i])
+    out[ok] = res
+    return out

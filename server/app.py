@@ -52,6 +52,7 @@ def build_services(settings: Settings) -> Services:
             box_hi_m=box_hi,
             quality_spacing_m=settings.quality_spacing_m,
             fit_workers=settings.fit_workers,
+            fit_in_process=settings.fit_in_process,
         ),
     )
     teleop = TeleopService(
@@ -99,6 +100,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             yield
         finally:
             rt.stop(services.runtime, services)
+            from server import fit_pool
+
+            fit_pool.shutdown()
             services.store.close()
 
     app = FastAPI(
@@ -133,4 +137,34 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             allow_headers=["Authorization", "Content-Type"],
         )
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    _document_models(app)
     return app
+
+
+def _document_models(app: FastAPI) -> None:
+    """Add the models of bodies validated by hand (the evaluate fast path) to the schema."""
+    from fastapi.openapi.utils import get_openapi
+    from pydantic.json_schema import models_json_schema
+
+    from server.schemas import EvaluateBatch, EvaluateOne
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            schema = get_openapi(
+                title=app.title,
+                version=app.version,
+                summary=app.summary,
+                routes=app.routes,
+                separate_input_output_schemas=False,
+            )
+            _, defs = models_json_schema(
+                [(EvaluateOne, "validation"), (EvaluateBatch, "validation")],
+                ref_template="#/components/schemas/{model}",
+            )
+            components = schema.setdefault("components", {}).setdefault("schemas", {})
+            for name, model_schema in defs.get("$defs", {}).items():
+                components.setdefault(name, model_schema)
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]

@@ -88,6 +88,9 @@ class Settings(BaseSettings):
         "left_arm", description="Robot the operator drives when no cell names one (--no-loop)."
     )
     fit_workers: int = Field(1, ge=1, le=16, description="Map fits that may run at once.")
+    fit_in_process: bool = Field(
+        True, description="Fit maps in worker processes, keeping the API and loop responsive."
+    )
     quality_spacing_m: float = Field(
         0.02, gt=0, le=0.5, description="Grid spacing of a map's quality over the box [m]."
     )

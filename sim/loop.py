@@ -18,7 +18,7 @@ Only the loop's thread touches the backend's physics and the IK model while it r
 threads call the setters (which take a lock and copy) and read `snapshot()`.
 
 Time: the loop's own clock (`loop_time_s`) advances by `dt` per tick in `run_ticks`, and by the
-time that really passed (at least `dt`, at most 4 `dt`) on the thread, so the watchdog, blends,
+time that really passed (at least `dt`, at most 50 ms) on the thread, so the watchdog, blends,
 velocity estimates and the twin's physics stay in step with the world even when a tick is late.
 """
 
@@ -57,6 +57,9 @@ from sim.safety import (
     smoothstep_rate,
 )
 from sim.snapshot import LoopSnapshot, RobotSnapshot, frozen_array
+
+# Longest time one late tick may advance the loop's clock and the twin [s].
+MAX_CATCH_UP_S = 0.05
 
 
 @dataclass
@@ -146,7 +149,11 @@ class ControlLoop:
             raise SimError(f"backend: it does not drive the cell's arms {missing}")
         for arm in cell.arms:
             names = tuple(backend.joint_names(arm.name))
-            if names != tuple(arm.joint_names):
+            # A driver may prefix the names ("left_shoulder_pan_joint"); the order must match.
+            if len(names) != len(arm.joint_names) or not all(
+                n == j or n.endswith(f"_{j}") or n.endswith(f"/{j}")
+                for n, j in zip(names, arm.joint_names, strict=True)
+            ):
                 raise SimError(
                     f"backend: arm {arm.name} has joints {list(names)}, the cell expects "
                     f"{list(arm.joint_names)}"
@@ -195,6 +202,7 @@ class ControlLoop:
         self._target_v_raw = np.zeros(3)
         self._target_w_raw = np.zeros(3)
         self._target_interval_s = 0.0
+        self._target_stamp = -np.inf
         self._engaged = False
         self._estop = False
         self._fault: str | None = None
@@ -222,10 +230,12 @@ class ControlLoop:
         why = arm.workspace.violation(p, q)
         if why is not None:
             raise TargetError(f"target: {self._primary} {why}")
+        # The velocity estimate needs the true spacing of the targets: the wall clock while the
+        # thread runs (ticks may be late), the loop's clock when stepped with run_ticks.
+        stamp = time.perf_counter() if self.running else self._t
         with self._lock:
-            t = self._t
-            if self._target_p is not None and t > self._target_t:
-                interval = t - self._target_t
+            if self._target_p is not None and stamp > self._target_stamp:
+                interval = stamp - self._target_stamp
                 self._target_v_raw = (p - self._target_p) / interval
                 dq = quat_mul_wxyz(q, quat_conj_wxyz(self._target_q))
                 self._target_w_raw = quat_log_wxyz(dq) / interval
@@ -234,7 +244,8 @@ class ControlLoop:
                 self._target_v_raw = np.zeros(3)
                 self._target_w_raw = np.zeros(3)
             self._target_p, self._target_q = p, q
-            self._target_t = t
+            self._target_t = self._t
+            self._target_stamp = stamp
 
     def engage(self) -> None:
         """Engage the clutch: every arm starts from where it is and blends to its target."""
@@ -431,10 +442,11 @@ class ControlLoop:
             next_t += period
             start = time.perf_counter()
             # The world does not wait for a late tick: advance the clock (and the twin) by the
-            # time that really passed, up to a few periods.
+            # time that really passed (bounded: kp * dt stays far below 1).
             elapsed = period if prev_start is None else start - prev_start
             prev_start = start
-            self._tick_timed(deadline_s=next_t, dt_s=min(max(elapsed, period), 4 * period))
+            dt_s = min(max(elapsed, period), max(4 * period, MAX_CATCH_UP_S))
+            self._tick_timed(deadline_s=next_t, dt_s=dt_s)
             now = time.perf_counter()
             if now > next_t + period:
                 # Far behind (e.g. the process was descheduled): skip the lost slots rather
@@ -485,6 +497,10 @@ class ControlLoop:
             self._publish(wall_s, states, {}, {}, 1.0, None, listeners)
             self._advance(dt)
             return
+        with self._lock:
+            if self._fault is not None and self._fault.startswith("backend:"):
+                # The arms answer again: say so, but stay disengaged until engage().
+                self._fault = "e-stop" if self._estop else None
         actual: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         for robot, arm in self._arms.items():
             p_w, q_w = self._ik.tcp_pose(robot)
@@ -608,7 +624,8 @@ class ControlLoop:
 
     def _on_fault(self, message: str) -> None:
         with self._lock:
-            self._fault = message
+            if not self._estop:  # a latched e-stop stays the headline
+                self._fault = message
             self._engaged = False
             self._engage_request = False
         for robot, arm in self._arms.items():

@@ -46,6 +46,7 @@ from sim.zenoh_session import (
 
 STATS_TOPIC = "replica/robot_sim/stats"
 _STAMP_BYTES = struct.calcsize(STAMP_FORMAT)
+_CATCH_UP_PERIODS = 5
 
 
 @dataclass(frozen=True)
@@ -137,11 +138,13 @@ class RobotSim:
         self._seq = 0
         self._ticks = 0
         self._pending: set[str] = set()
+        self.error: str | None = None
         self._session = open_session(zc)
         self.stats_key = ros_key(STATS_TOPIC, zc.namespace_prefix)
         self._entities: list[Any] = []
         try:
             for arm in self._arms.values():
+                # Not express: batching absorbs a stalled I/O thread (see ZenohBackend).
                 arm.publisher = self._session.declare_publisher(arm.state_key)
                 self._entities.append(
                     self._session.declare_subscriber(
@@ -167,6 +170,11 @@ class RobotSim:
             raise BackendError("robot-sim: already started")
         self._thread = threading.Thread(target=self.run, name="robot-sim", daemon=True)
         self._thread.start()
+
+    @property
+    def running(self) -> bool:
+        """True while the tick thread runs."""
+        return self._thread is not None and self._thread.is_alive()
 
     def stop(self) -> None:
         """Stop ticking, zero every arm and close the session. Idempotent."""
@@ -196,16 +204,18 @@ class RobotSim:
         t0 = time.monotonic()
         end = float("inf") if duration_s is None else t0 + duration_s
         last = t0
+        deadline = t0 + period
         steps_done = 0
         while not self._stop.is_set():
             now = time.monotonic()
             if now >= end:
                 break
-            wait = last + period - now
-            if wait > 0:
-                woken = False if self.config.fixed_rate else self._wake.wait(wait)
+            woken = False
+            if now < deadline:
                 if self.config.fixed_rate:
-                    time.sleep(wait)
+                    time.sleep(deadline - now)
+                else:
+                    woken = self._wake.wait(deadline - now)
                 if self._stop.is_set():
                     break
                 now = time.monotonic()
@@ -216,10 +226,19 @@ class RobotSim:
                 self._wake.clear()
                 self._pending.clear()
             last = now
+            # Clock ticks keep their schedule (the rate holds on average despite late
+            # wake-ups); a command tick starts a new period; after a stall of more than
+            # _CATCH_UP_PERIODS the schedule restarts instead of bursting.
+            late = now - deadline > _CATCH_UP_PERIODS * period
+            deadline = now + period if woken or late else deadline + period
             # Step whole MuJoCo steps so the twin's clock follows the wall clock.
             owed = round((now - t0) / timestep) - steps_done
             n = max(1, owed)
-            self._tick(n * timestep, now)
+            try:
+                self._tick(n * timestep, now)
+            except Exception as exc:  # a broken twin or session: stop publishing, visibly
+                self.error = f"robot-sim: tick failed: {type(exc).__name__}: {exc}"
+                break
             steps_done += n
 
     # --- ticks --------------------------------------------------------------------------------

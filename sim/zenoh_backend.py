@@ -140,6 +140,8 @@ class ZenohBackend:
         self._subscribers: list[Any] = []
         try:
             for link in self._links.values():
+                # Not express: batching absorbs a stalled I/O thread, where express messages
+                # fill the small transmission queue and get dropped (seen under load).
                 link.publisher = self._session.declare_publisher(link.command_key)
                 link.gripper_publisher = self._session.declare_publisher(link.gripper_key)
                 self._subscribers.append(

@@ -78,7 +78,9 @@ def kperturbed(seed: int = 0, n: int = 20, ks: tuple[int, ...] = (8, 16, 32)) ->
     return out
 
 
-def kswap(seed: int = 0, n: int = 10, ks: tuple[int, ...] = tuple(range(6, 13))) -> list[Environment]:
+def kswap(
+    seed: int = 0, n: int = 10, ks: tuple[int, ...] = tuple(range(6, 13))
+) -> list[Environment]:
     """n environments for each K in ks (rigid motion + 1 cm noise, two keypoints swapped)."""
     rng = np.random.default_rng(seed)
     out = []

@@ -14,6 +14,7 @@ numbers measure); the comparison run without feed-forward is stepped faster than
 from __future__ import annotations
 
 import argparse
+import gc
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -79,22 +80,69 @@ class Trajectory:
         return [(i + 1) * seg_s - 1e-6 for i in range(len(self.points) - 1)]
 
 
-@dataclass
 class _Record:
-    t: list[float]
-    moving: list[bool]
-    primary_cmd: list[np.ndarray]
-    primary_act: list[np.ndarray]
-    follower_cmd: list[np.ndarray]
-    follower_act: list[np.ndarray]
-    primary_speed: list[float]
-    follower_speed: list[float]
-    limited: list[bool]
-    tick_ms: list[float]
+    """Per-tick samples in preallocated arrays (few objects: no GC pauses while recording).
 
+    Columns: 0 trajectory time (wall clock in real time, the loop's clock when stepped),
+    1 moving, 2-4 primary target, 5-7 primary tcp, 8-10 follower target, 11-13 follower tcp,
+    14 primary speed, 15 follower speed, 16 limited, 17 tick ms.
+    """
 
-def _new_record() -> _Record:
-    return _Record([], [], [], [], [], [], [], [], [], [])
+    def __init__(self, capacity: int) -> None:
+        self.data = np.full((capacity, 18), np.nan)
+        self.n = 0
+
+    def add(self, s: Any, primary: str, follower: str, moving: bool, t_s: float) -> None:
+        if self.n >= len(self.data):
+            return
+        p, f = s.robots[primary], s.robots[follower]
+        row = self.data[self.n]
+        row[0], row[1] = t_s, moving
+        for col, value in ((2, p.target_position), (5, p.actual_position)):
+            if value is not None:
+                row[col : col + 3] = value
+        for col, value in ((8, f.target_position), (11, f.actual_position)):
+            if value is not None:
+                row[col : col + 3] = value
+        row[14], row[15] = p.speed_mps, f.speed_mps
+        row[16], row[17] = s.speed_scale < 1.0, s.last_tick_ms
+        self.n += 1
+
+    @property
+    def rows(self) -> np.ndarray:
+        return self.data[: self.n]
+
+    @property
+    def t(self) -> np.ndarray:
+        return self.rows[:, 0]
+
+    @property
+    def moving(self) -> np.ndarray:
+        return self.rows[:, 1] > 0.5
+
+    @property
+    def follower_cmd(self) -> np.ndarray:
+        return self.rows[:, 8:11]
+
+    @property
+    def follower_act(self) -> np.ndarray:
+        return self.rows[:, 11:14]
+
+    @property
+    def primary_speed(self) -> np.ndarray:
+        return self.rows[:, 14]
+
+    @property
+    def follower_speed(self) -> np.ndarray:
+        return self.rows[:, 15]
+
+    @property
+    def limited(self) -> np.ndarray:
+        return self.rows[:, 16] > 0.5
+
+    @property
+    def tick_ms(self) -> np.ndarray:
+        return self.rows[:, 17]
 
 
 def _trial(
@@ -125,21 +173,16 @@ def _trial(
     config = LoopConfig(rate_hz=rate_hz, feedforward=feedforward)
     loop = ControlLoop(cell, backend, config, ik_model=ik_model)
     loop.set_follower_map(follower.name, m, map_id=method, force=True)
-    rec = _new_record()
+    # Real time can run a few more ticks than planned (skipped slots): leave room.
+    rec = _Record(n_ticks + round(2 * rate_hz) + 1000)
     moving_flag = [False]
 
+    clock: list[float | None] = [None]  # wall-clock start of a real-time run
+
     def listen(s: Any) -> None:
-        p, f = s.robots[primary.name], s.robots[follower.name]
-        rec.t.append(s.loop_time_s)
-        rec.moving.append(moving_flag[0])
-        rec.primary_cmd.append(p.target_position)
-        rec.primary_act.append(p.actual_position)
-        rec.follower_cmd.append(f.target_position)
-        rec.follower_act.append(f.actual_position)
-        rec.primary_speed.append(p.speed_mps)
-        rec.follower_speed.append(f.speed_mps)
-        rec.limited.append(s.speed_scale < 1.0)
-        rec.tick_ms.append(s.last_tick_ms)
+        t0 = clock[0]
+        t_s = s.loop_time_s if t0 is None else time.perf_counter() - t0
+        rec.add(s, primary.name, follower.name, moving_flag[0], t_s)
 
     p0, _, _ = traj.at(0.0)
     loop.set_primary_target(p0, DOWN_WXYZ)
@@ -148,7 +191,11 @@ def _trial(
     wall_s = 0.0
     try:
         if realtime:
+            # Keep the collector from walking the setup's objects during the run.
+            gc.collect()
+            gc.freeze()
             start = time.perf_counter()
+            clock[0] = start
             loop.start()
             # Stream targets at ~250 Hz by wall time, like an operator's device would.
             while True:
@@ -162,6 +209,7 @@ def _trial(
             snap = loop.snapshot()
             loop.stop()
             wall_s = time.perf_counter() - start
+            gc.unfreeze()
         else:
             for k in range(n_ticks):
                 p, moving, _ = traj.at(k / rate_hz)
@@ -173,9 +221,9 @@ def _trial(
         loop.stop()
         backend.close()
 
-    t = np.array(rec.t)
-    f_cmd, f_act = np.array(rec.follower_cmd), np.array(rec.follower_act)
-    moving = np.array(rec.moving)
+    t = rec.t
+    f_cmd, f_act = rec.follower_cmd, rec.follower_act
+    moving = rec.moving
     settled, settled_tracking = [], []
     for target, t_settle in zip(sequence, traj.settle_times(), strict=True):
         i = int(np.searchsorted(t, t_settle))
@@ -183,8 +231,8 @@ def _trial(
         settled.append(float(np.linalg.norm(f_act[i] - follower.keypoints[target]) * 1e3))
         settled_tracking.append(float(np.linalg.norm(f_act[i] - f_cmd[i]) * 1e3))
     track = np.linalg.norm(f_cmd - f_act, axis=1)
-    p_speed = np.nan_to_num(np.array(rec.primary_speed))
-    f_speed = np.nan_to_num(np.array(rec.follower_speed))
+    p_speed = np.nan_to_num(rec.primary_speed)
+    f_speed = np.nan_to_num(rec.follower_speed)
     out: dict[str, Any] = {
         "settled_error_mm": settled,
         "settled_tracking_error_mm": settled_tracking,
@@ -221,8 +269,8 @@ def _figure(path: Path, results: dict[str, dict[str, Any]], records: dict[str, A
     colours = ("tab:red", "tab:green", "tab:blue")
     for j, method in enumerate(methods):
         rec = records[method]
-        t = np.array(rec.t)
-        cmd, act = np.array(rec.follower_cmd), np.array(rec.follower_act)
+        t = rec.t
+        cmd, act = rec.follower_cmd, rec.follower_act
         ax = axes[0][j]
         for k, axis in enumerate("xyz"):
             ax.plot(t, cmd[:, k], "--", color=colours[k], lw=1.0, label=f"{axis} command")

@@ -15,6 +15,7 @@ import json
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -46,7 +47,7 @@ def config_from_args(args: argparse.Namespace) -> Any:
     from server.errors import SettingsError
     from sim.errors import BackendError
     from sim.robot_sim import RobotSimConfig
-    from sim.zenoh_session import ZenohConfig
+    from sim.zenoh_session import ZenohConfig, session_config
 
     robots = tuple(r.strip() for r in str(args.robots).split(",") if r.strip())
     try:
@@ -57,6 +58,7 @@ def config_from_args(args: argparse.Namespace) -> Any:
             config_file=args.zenoh_config,
             namespace_prefix=args.namespace_prefix,
         )
+        session_config(zc)  # bad endpoints or modes fail here, before the twin is built
         return RobotSimConfig(
             robots,
             zc,
@@ -96,12 +98,17 @@ def run(args: argparse.Namespace) -> int:
             f"rate_hz={config.rate_hz:g} stats={sim.stats_key}",
             flush=True,
         )
-        stop.wait(timeout=args.duration)
+        end = None if args.duration is None else time.monotonic() + args.duration
+        while not stop.wait(0.05) and sim.running:
+            if end is not None and time.monotonic() >= end:
+                break
     finally:
         sim.stop()
         twin.close()
         for s, handler in previous.items():
             signal.signal(s, handler)
     print(json.dumps({"robot_sim": [st.__dict__ for st in sim.stats()]}), flush=True)
-    sys.stdout.flush()
+    if sim.error is not None:
+        print(f"replica: error: {sim.error}", file=sys.stderr)
+        return 1
     return 0

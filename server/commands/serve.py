@@ -71,7 +71,9 @@ def settings_from_args(args: argparse.Namespace) -> Any:
 
 def bind_socket(host: str, port: int) -> socket.socket:
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
+    # proto=IPPROTO_TCP matters: asyncio sets TCP_NODELAY on accepted connections only for
+    # sockets that say they are TCP; without it Nagle + delayed ACK add ~40 ms per response.
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
         sock.bind((host, port))
@@ -144,7 +146,13 @@ def run(args: argparse.Namespace) -> int:
             task.cancel()
 
     try:
-        asyncio.run(main())
+        # uvicorn's loop factory: uvloop when installed, like `uvicorn.run`.
+        factory = getattr(config, "get_loop_factory", lambda: None)()
+        if factory is None:
+            asyncio.run(main())
+        else:
+            with asyncio.Runner(loop_factory=factory) as runner:
+                runner.run(main())
     finally:
         sock.close()
     return 0 if server.started else 1

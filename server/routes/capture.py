@@ -1,15 +1,17 @@
 """`/workspaces/{name}/capture` and `/workspaces/{name}/tags`: AprilTag keypoint capture.
 
-A capture takes one or more uploaded images (or frames from a device / stream URL), the
-camera that took them (a stored camera by name, or its parameters as JSON), and the
-workspace's tag map; it sets the captured keypoints (source `apriltag`) in one transaction,
-which marks the maps fitted from them stale. `dry_run=true` reports what would change and
-stores nothing. Every bad input is a 422 naming the field; the keypoints are then untouched.
+A capture takes one or more uploaded images (or frames from a device / stream URL, or
+renders of the MuJoCo twin's cameras), the camera that took each (a stored camera by name,
+or its parameters as JSON), and the workspace's tag map; it sets the captured keypoints
+(source `apriltag`) in one transaction, which marks the maps fitted from them stale.
+`dry_run=true` reports what would change and stores nothing. Every bad input is a 422
+naming the field; the keypoints are then untouched.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import threading
 from typing import Annotated, Any
 
@@ -197,6 +199,11 @@ def _images(image: list[UploadFile] | None, stream: str | None, n_frames: int) -
     try:
         if stream:
             src: int | str = int(stream) if stream.strip().isdigit() else stream.strip()
+            if isinstance(src, str) and "://" not in src and not os.path.isfile(src):
+                raise InvalidInputError(
+                    f"stream: {src!r} is neither a device index, a file nor a URL",
+                    field="stream",
+                )
             return read_frames(src, n_frames=n_frames, timeout_s=10.0)
         if not image:
             raise InvalidInputError(
@@ -211,6 +218,11 @@ def _images(image: list[UploadFile] | None, stream: str | None, n_frames: int) -
             out.append(decode_image(f.file.read(), "image" if i == 0 else f"image[{i}]"))
         return out
     except CaptureError as exc:
+        # read_frames names its argument `source`; here that is the `stream` field.
+        if exc.field == "source":
+            raise InvalidInputError(
+                str(exc).replace("source:", "stream:", 1), field="stream"
+            ) from None
         raise InvalidInputError(str(exc), field=exc.field) from None
 
 

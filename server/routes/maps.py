@@ -7,7 +7,9 @@ from typing import Annotated, Any
 import anyio
 import numpy as np
 from fastapi import APIRouter, Depends, Path, Query, Request, Response
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from pydantic import ValidationError
 
 from server.routes.deps import AUTH, errors, services
 from server.schemas import EvaluateBatch, EvaluateOne, MapIn, MapList, MapOut, PoseBatchOut, PoseOut
@@ -70,14 +72,44 @@ async def refit_map(id: MapId, request: Request, svc: Svc) -> MapOut:
     return MapOut.of(record)
 
 
+EVALUATE_OPENAPI = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "application/json": {
+                "schema": {
+                    "anyOf": [
+                        {"$ref": "#/components/schemas/EvaluateOne"},
+                        {"$ref": "#/components/schemas/EvaluateBatch"},
+                    ]
+                }
+            }
+        },
+    }
+}
+
+
 @router.post(
     "/{id}/evaluate",
     operation_id="evaluate_map",
     response_model=PoseOut | PoseBatchOut,
     responses=errors(404, 422),
+    openapi_extra=EVALUATE_OPENAPI,
 )
-async def evaluate_map(id: MapId, body: EvaluateOne | EvaluateBatch, svc: Svc) -> Any:
+async def evaluate_map(id: MapId, request: Request, svc: Svc) -> Any:
     """Map one pose `{position, wxyz?, velocity?}` or a batch `{"poses": [...]}` (<= 10 000)."""
+    # The hot path of the API: the body is validated by pydantic-core straight from the
+    # bytes (the same models as documented), skipping FastAPI's generic body machinery.
+    raw = await request.body()
+    # Pick the branch by the one key that tells them apart: validating against the union
+    # would parse a 10 000-pose batch twice.
+    model = EvaluateBatch if b'"poses"' in raw else EvaluateOne
+    try:
+        body = model.model_validate_json(raw or b"null")
+    except ValidationError as exc:
+        raise RequestValidationError(
+            [{**e, "loc": ("body", *e.get("loc", ()))} for e in exc.errors()]
+        ) from None
     batch = isinstance(body, EvaluateBatch)
     poses = body.poses if batch else [body]
     positions, wxyz, velocities = _arrays(poses, batch)

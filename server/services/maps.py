@@ -36,13 +36,15 @@ _FALLBACK_MIN_KEYPOINTS = {"kabsch": 3, "affine": 4, "tps": 4}
 @dataclass(frozen=True)
 class MapServiceConfig:
     """default_method: used when a fit names none. box_lo_m/box_hi_m (3,): the follower
-    workspace box the quality is computed over [m]. fit_workers: fits run at once."""
+    workspace box the quality is computed over [m]. fit_workers: fits run at once.
+    fit_in_process: fit in worker processes (server.fit_pool), not in the API's process."""
 
     default_method: str = "auto"
     box_lo_m: tuple[float, float, float] = (0.2, -0.2, 0.85)
     box_hi_m: tuple[float, float, float] = (1.0, 0.8, 1.45)
     quality_spacing_m: float = 0.02
     fit_workers: int = 1
+    fit_in_process: bool = True
 
 
 def methods() -> tuple[str, ...]:
@@ -289,15 +291,22 @@ class MapService:
         dst_q = np.array([fk[n].wxyz for n in names], dtype=float) if orient else None
         import mapping
 
+        lo, hi = np.asarray(self.config.box_lo_m), np.asarray(self.config.box_hi_m)
+        spacing = self.config.quality_spacing_m
         with self._fit_slots:
             try:
-                fitted = mapping.fit(method, src, dst, src_wxyz=src_q, dst_wxyz=dst_q, **options)
-                quality = mapping.quality(
-                    fitted,
-                    np.asarray(self.config.box_lo_m),
-                    np.asarray(self.config.box_hi_m),
-                    spacing=self.config.quality_spacing_m,
-                )
+                if self.config.fit_in_process:
+                    from server.fit_pool import fit_in_worker
+
+                    args = (method, src, dst, src_q, dst_q, options, lo, hi, spacing)
+                    fitted, quality = fit_in_worker(self.config.fit_workers, *args)
+                else:
+                    fitted = mapping.fit(
+                        method, src, dst, src_wxyz=src_q, dst_wxyz=dst_q, **options
+                    )
+                    quality = mapping.quality(fitted, lo, hi, spacing=spacing)
+            except FitError:
+                raise
             except (mapping.MappingError, TypeError) as exc:
                 field = _option_field(str(exc), options)
                 raise FitError(f"fit failed ({method}): {exc}", field=field) from None

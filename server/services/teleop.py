@@ -115,10 +115,13 @@ class TeleopService:
             return {r["robot"]: int(r["map_id"]) for r in rows}
 
     def state(self) -> TeleopState:
+        loop = self._loop
+        if loop is not None:
+            # Lock-free: the loop's snapshot is immutable, and the stream must never wait
+            # behind a command that is settling.
+            return self._loop_state(loop.snapshot())
         with self._lock:
             self._seq += 1
-            if self._loop is not None:
-                return self._loop_state(self._loop.snapshot())
             return self._own_state()
 
     # commands ----------------------------------------------------------------------------
@@ -152,6 +155,7 @@ class TeleopService:
                 raise ConflictError(f"fault: {fault}; reset before engaging", code="fault")
             if self._loop is not None:
                 self._forward(self._loop.engage)
+                self._settle(lambda snap: snap.engaged or snap.fault is not None)
             self._engaged = True
             return self.state()
 
@@ -159,6 +163,7 @@ class TeleopService:
         with self._lock:
             if self._loop is not None:
                 self._forward(self._loop.disengage)
+                self._settle(lambda snap: not snap.engaged)
             self._engaged = False
             return self.state()
 
@@ -166,6 +171,7 @@ class TeleopService:
         with self._lock:
             if self._loop is not None:
                 self._forward(self._loop.estop)
+                self._settle(lambda snap: snap.estop)
             self._estop = True
             self._engaged = False
             return self.state()
@@ -175,13 +181,15 @@ class TeleopService:
         with self._lock:
             if self._loop is not None:
                 self._forward(self._loop.reset)
+                self._settle(lambda snap: not snap.estop)
             self._estop = False
             self._fault = None
             self._engaged = False
             return self.state()
 
     def assign_map(self, robot: str, map_id: int | None, *, force: bool = False) -> TeleopState:
-        """Let map `map_id` drive follower `robot` (None: no map, the follower holds still).
+        """Let map `map_id` drive follower `robot` (None: unassign; the loop then uses the
+        identity map).
 
         Admission: the map must exist (404), link the primary robot's workspace to one of
         `robot`'s (422), be fresh (409 `map_stale`), not fold (409 `map_not_admissible`) and
@@ -295,6 +303,13 @@ class TeleopService:
             raise ConflictError(f"control loop: {exc}", code="loop_refused") from None
         except (ValueError, ServerError) as exc:
             raise InvalidInputError(str(exc)) from None
+
+    def _settle(self, done: Callable[[Any], bool], timeout_s: float = 0.25) -> None:
+        """Wait (briefly) until the loop's snapshot shows a command took effect, so the state
+        a command returns is the state after it; the loop applies commands on its next tick."""
+        deadline = time.monotonic() + timeout_s
+        while not done(self._loop.snapshot()) and time.monotonic() < deadline:
+            time.sleep(0.002)
 
     def _is_estopped(self) -> bool:
         if self._loop is not None:

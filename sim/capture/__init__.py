@@ -1,7 +1,8 @@
 """AprilTag keypoint capture: detection, pose, multi-frame fusion, sources, twin renders.
 
-Pure parts (detection, pose, fusion) need only numpy, scipy and OpenCV; `twin` needs MuJoCo
-and is imported on use. OpenCV itself is imported on first use, not with the package.
+Detection, pose and fusion need numpy, scipy and OpenCV only; MuJoCo is used by the twin
+functions (`add_tags`, `TwinRenderer`, `TwinCapture`, `twin_camera`). OpenCV and MuJoCo
+are imported inside the functions that use them, not with this package.
 """
 
 from sim.capture.camera import CameraModel, validate_rigid

@@ -17,7 +17,8 @@ class TagPose:
     T_camera_tag, T_workspace_tag: (4, 4); the tag frame has x right, y up (as printed) and z
     out of the printed face. reprojection_error_px: RMS corner reprojection error [px];
     side_px: shortest side of the corner quadrilateral [px]; view_angle_rad: angle between
-    the tag's +z and the direction to the camera (0: seen head-on).
+    the tag's +z and the direction to the camera (0: seen head-on); T_workspace_tag_alt,
+    reprojection_error_alt_px: IPPE's other solution (None / inf when there is none).
     """
 
     tag_id: int
@@ -26,6 +27,8 @@ class TagPose:
     reprojection_error_px: float
     side_px: float
     view_angle_rad: float
+    T_workspace_tag_alt: np.ndarray | None = None
+    reprojection_error_alt_px: float = float("inf")
 
 
 def tag_object_points(tag_size_m: float) -> np.ndarray:
@@ -34,21 +37,47 @@ def tag_object_points(tag_size_m: float) -> np.ndarray:
     return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
 
 
+def _transform(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    import cv2
+
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(rvec)[0]
+    T[:3, 3] = np.asarray(tvec, dtype=float).reshape(3)
+    return T
+
+
 def estimate_tag_pose(detection: TagDetection, camera: CameraModel, tag_size_m: float) -> TagPose:
-    """Pose of `detection` given the camera and the tag's black-square side [m]."""
+    """Pose of `detection` given the camera and the tag's black-square side [m].
+
+    IPPE gives the two poses a square can have from four corners (mirror tilts about the
+    line of sight); the better one is `T_camera_tag`, the other is kept as
+    `T_workspace_tag_alt` with its residual: close residuals flag an ambiguous tilt.
+    """
     import cv2
 
     obj = tag_object_points(tag_size_m)
     img = detection.corners_px.reshape(4, 1, 2).astype(np.float64)
-    ok, rvec, tvec = cv2.solvePnP(obj, img, camera.K, camera.dist, flags=cv2.SOLVEPNP_IPPE_SQUARE)
-    R, _ = cv2.Rodrigues(rvec)
-    T_camera_tag = np.eye(4)
-    T_camera_tag[:3, :3] = R
-    T_camera_tag[:3, 3] = tvec.reshape(3)
-    proj, _ = cv2.projectPoints(obj, rvec, tvec, camera.K, camera.dist)
-    err = float(np.sqrt(np.mean(np.sum((proj.reshape(4, 2) - detection.corners_px) ** 2, 1))))
-    if not ok or not np.all(np.isfinite(T_camera_tag)):
-        err = float("inf")
+    try:
+        n, rvecs, tvecs, _ = cv2.solvePnPGeneric(
+            obj, img, camera.K, camera.dist, flags=cv2.SOLVEPNP_IPPE_SQUARE
+        )
+    except cv2.error:
+        n = 0
+    sols = []
+    for i in range(int(n)):
+        T = _transform(rvecs[i], tvecs[i])
+        if not np.all(np.isfinite(T)):
+            continue
+        proj, _ = cv2.projectPoints(obj, rvecs[i], tvecs[i], camera.K, camera.dist)
+        err = float(np.sqrt(np.mean(np.sum((proj.reshape(4, 2) - detection.corners_px) ** 2, 1))))
+        sols.append((err, T))
+    sols.sort(key=lambda e: e[0])
+    if sols:
+        err, T_camera_tag = sols[0]
+    else:
+        err, T_camera_tag = float("inf"), np.eye(4)
+    alt = sols[1] if len(sols) > 1 else None
+    R = T_camera_tag[:3, :3]
     sides = np.linalg.norm(detection.corners_px - np.roll(detection.corners_px, -1, 0), axis=1)
     t = T_camera_tag[:3, 3]
     to_camera = -t / max(np.linalg.norm(t), 1e-12)
@@ -60,4 +89,6 @@ def estimate_tag_pose(detection: TagDetection, camera: CameraModel, tag_size_m: 
         reprojection_error_px=err,
         side_px=float(sides.min()),
         view_angle_rad=float(np.arccos(cos_view)),
+        T_workspace_tag_alt=None if alt is None else camera.T_workspace_camera @ alt[1],
+        reprojection_error_alt_px=float("inf") if alt is None else alt[0],
     )

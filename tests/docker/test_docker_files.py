@@ -331,6 +331,26 @@ def test_readme_and_docs_agree_with_the_image() -> None:
         assert name in CONTAINER_ONLY_ENV or settings_path_exists(name), name
 
 
+class _ComposeLoader(yaml.SafeLoader):
+    """PyYAML plus compose's `!reset` tag (used by the override shown in the docs)."""
+
+
+_ComposeLoader.add_constructor("!reset", lambda loader, node: None)
+
+
+def test_docs_compose_override_names_real_services_and_settings(compose: dict[str, Any]) -> None:
+    docs = (REPO / "docs" / "docker.md").read_text()
+    blocks = re.findall(r"```yaml\n(.*?)```", docs, flags=re.S)
+    assert blocks, "docs/docker.md shows no compose override"
+    for block in blocks:
+        override = yaml.load(block, Loader=_ComposeLoader)  # a SafeLoader subclass
+        assert set(override["services"]) <= set(compose["services"])
+        for service in override["services"].values():
+            assert service.get("network_mode") == "host"
+            for name in service.get("environment", {}):
+                assert settings_path_exists(name), name
+
+
 # --- entrypoint and health check ---------------------------------------------------------------
 
 

@@ -13,7 +13,6 @@ import mapping
 from mapping import _kernels, quat
 from mapping import _kernels_cdiff as kc
 from mapping.certified import Certificate, CertifiedMap, fit_cdiff, position_numpy
-from mapping.quality import lipschitz_lower_bound
 
 HYP = settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -108,8 +107,12 @@ def test_lipschitz_bound_is_an_upper_bound(seed: int, K: int, sigma: float) -> N
     W = rng.normal(0.0, 0.05, (K, 3))
     upper, seen, _ = kc.kernels()["lipschitz_bound"](C, W, sigma, 0.25, 0.0, 60_000)
     assert seen <= upper * (1 + 1e-9)
-    X = np.concatenate([_grid(C.min(0) - 2 * sigma, C.max(0) + 2 * sigma, 25),
-                        (C[:, None, :] + rng.normal(0, sigma, (K, 200, 3))).reshape(-1, 3)])
+    X = np.concatenate(
+        [
+            _grid(C.min(0) - 2 * sigma, C.max(0) + 2 * sigma, 25),
+            (C[:, None, :] + rng.normal(0, sigma, (K, 200, 3))).reshape(-1, 3),
+        ]
+    )
     E = X[:, None, :] - C[None]
     k = np.exp(-(E**2).sum(-1) / (2 * sigma**2))
     D = np.einsum("ka,nkb->nab", W, -k[..., None] * E / sigma**2)
@@ -142,7 +145,9 @@ def test_swapped_keypoints_get_an_uncrossing_swirl() -> None:
         assert q.min_det > 0 and not q.folds
         assert q.gradient_ratio < 4.0
     # a pure swap of two keypoints among fixed ones needs the swirl
-    src = np.array([[0.2, 0.2, 0.2], [0.4, 0.2, 0.2], [0.3, 0.4, 0.2], [0.3, 0.3, 0.4], [0.5, 0.5, 0.5]])
+    src = np.array(
+        [[0.2, 0.2, 0.2], [0.4, 0.2, 0.2], [0.3, 0.4, 0.2], [0.3, 0.3, 0.4], [0.5, 0.5, 0.5]]
+    )
     dst = src.copy()
     dst[[0, 1]] = dst[[1, 0]]
     m = fit_cdiff(src, dst)
@@ -209,8 +214,8 @@ def test_nearly_coincident_keypoints() -> None:
     src = rng.uniform(0.1, 0.6, (5, 3))
     src[1] = src[0] + [2e-5, 0, 0]
     # consistent goals (the close pair moves together): interpolated
-    dst = src + [0.05, 0.0, 0.02] + np.array([[0, 0, 0], [0, 0, 0], [0.03, 0, 0], [0, 0.02, 0],
-                                              [0, 0, -0.03]])
+    moves = np.array([[0, 0, 0], [0, 0, 0], [0.03, 0, 0], [0, 0.02, 0], [0, 0, -0.03]])
+    dst = src + np.array([0.05, 0.0, 0.02]) + moves
     m = fit_cdiff(src, dst)
     assert m.report.error_max_m <= 1e-4
     # inconsistent goals: an exact map would need a gradient of ~1e4: a clear error ...
@@ -340,9 +345,17 @@ def test_serialisation_round_trip() -> None:
 @pytest.mark.parametrize(
     ("option", "value"),
     [
-        ("mu", 0.0), ("mu", 1.0), ("mu", "x"), ("tol_m", -1.0), ("max_iterations", 0),
-        ("width", "wide"), ("width", -1.0), ("affine", "projective"), ("max_gradient", 0.0),
-        ("orientation_width", float("nan")), ("lipschitz_rel_tol", 0.0),
+        ("mu", 0.0),
+        ("mu", 1.0),
+        ("mu", "x"),
+        ("tol_m", -1.0),
+        ("max_iterations", 0),
+        ("width", "wide"),
+        ("width", -1.0),
+        ("affine", "projective"),
+        ("max_gradient", 0.0),
+        ("orientation_width", float("nan")),
+        ("lipschitz_rel_tol", 0.0),
     ],
 )
 def test_bad_option_values_name_the_option(option: str, value: object) -> None:

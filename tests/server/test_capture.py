@@ -264,7 +264,14 @@ def _bad_cases():
             "bad stream",
             None,
             {"camera": "top", "stream": "/nonexistent/video.avi"},
-            "source",
+            "stream",
+            "neither a device index",
+        ),
+        (
+            "bad device",
+            None,
+            {"camera": "top", "stream": "9"},
+            "stream",
             "cannot open",
         ),
         (

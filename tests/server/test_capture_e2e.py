@@ -152,6 +152,7 @@ def test_capture_fit_and_follow(twin, client):
             assert settled >= 250, f"primary did not settle on {name}"
             got = snap.robots[follower.name].actual_position
             errors[name] = float(np.linalg.norm(got - follower.keypoints[name]))
+        print("follower error at each real block [m]:", errors)  # shown with pytest -s
         assert max(errors.values()) < 0.010, errors
     finally:
         loop.stop()

@@ -25,17 +25,12 @@ def test_serve_prints_urls_and_answers(live_server):
     assert httpx.get(f"{live_server.url}/api/v1/workspaces", timeout=10).status_code == 401
 
 
-def test_sigterm_shuts_down_gracefully(tmp_path):
-    server = LiveServer(tmp_path / "d", "--no-demo").start()
-    # uvicorn re-raises the signal after a clean shutdown, so the exit status says SIGTERM.
-    assert server.stop() in (0, -signal.SIGTERM)
-    assert "Application shutdown complete" in "".join(server.output)
-
-
 def test_generated_token_is_printed_once(tmp_path):
     env = {"REPLICA_API_TOKEN": None}
     first = LiveServer(tmp_path / "d", "--no-demo", env=env).start()
-    first.stop()
+    # SIGTERM shuts down gracefully; uvicorn then re-raises the signal, hence that status.
+    assert first.stop() in (0, -signal.SIGTERM)
+    assert "Application shutdown complete" in "".join(first.output)
     token = (tmp_path / "d" / "api_token").read_text().strip()
     assert f"API token {token}" in "".join(first.output)
     second = LiveServer(tmp_path / "d", "--no-demo", env=env).start()

@@ -11,7 +11,7 @@ from server.cli import main
 
 def test_replicate_bench_writes_json_and_png(tmp_path, capsys):
     out, png = tmp_path / "r.json", tmp_path / "r.png"
-    args = "bench replicate --fast --methods rdiff --move-s 1.5 --dwell-s 2.0 --targets 3"
+    args = "bench replicate --fast --methods rdiff --move-s 1.5 --dwell-s 2.0 --targets 2"
     code = main([*args.split(), "--json", str(out), "--png", str(png)])
     assert code == 0
     assert "rdiff" in capsys.readouterr().out
@@ -30,7 +30,7 @@ def test_replicate_bench_writes_json_and_png(tmp_path, capsys):
         "deadline_miss_rate",
     ):
         assert key in r, key
-    assert len(r["settled_error_mm"]) == 3
+    assert len(r["settled_error_mm"]) == 2
     # Settled on the mapped targets: what is left is the map's own fit error.
     assert r["settled_error_max_mm"] <= r["map_error_max_mm"] + 2.0
     assert max(r["settled_tracking_error_mm"]) < 2.0

@@ -16,7 +16,15 @@ from sim import (
     TargetError,
     build_model,
 )
-from sim.config import DOWN_WXYZ, EXP1_LEFT, EXP1_RIGHT, HOME_TCP_M, arm_at
+from sim.config import (
+    DOWN_WXYZ,
+    EXP1_LEFT,
+    EXP1_RIGHT,
+    EXP2_LEFT,
+    EXP2_RIGHT,
+    HOME_TCP_M,
+    arm_at,
+)
 from sim.ik import IkSolver
 
 from .maps import AffineTestMap, scaled_about, shift
@@ -47,6 +55,7 @@ def engaged_at_home(make_loop, **config):
 
 
 def test_ik_converges_from_home_to_every_keypoint(cell, paper_ik_model):
+    """Experiments 1 and 2, both columns, gripper pointing down."""
     ik = IkSolver(
         cell,
         kp=2.0,
@@ -56,14 +65,16 @@ def test_ik_converges_from_home_to_every_keypoint(cell, paper_ik_model):
         max_joint_speed_rps=3.0,
         model=paper_ik_model,
     )
-    for arm, table in ((cell.arms[0], EXP1_LEFT), (cell.arms[1], EXP1_RIGHT)):
+    tables = ((cell.arms[0], EXP1_LEFT), (cell.arms[1], EXP1_RIGHT))
+    tables += ((cell.arms[0], EXP2_LEFT), (cell.arms[1], EXP2_RIGHT))
+    for arm, table in tables:
         for p_ws in table.values():
             q = {a.name: np.array(a.home_q) for a in cell.arms}
             goal = np.array(p_ws) + arm.T_world_workspace[:3, 3]
-            for _ in range(600):  # 600 steps of 20 ms with the kp = 2 law: e^-24
+            for _ in range(150):  # 150 steps of 80 ms with the kp = 2 law: 0.84^150 ~ 1e-11
                 ik.set_joint_positions(q)
                 result = ik.solve({arm.name: (goal, DOWN)})
-                q[arm.name] = q[arm.name] + 0.02 * result.velocities[arm.name]
+                q[arm.name] = q[arm.name] + 0.08 * result.velocities[arm.name]
             ik.set_joint_positions(q)
             p, wxyz = ik.tcp_pose(arm.name)
             assert np.linalg.norm(p - goal) < 1e-4, (arm.name, p_ws)
@@ -327,3 +338,12 @@ def test_engage_without_targets_trips_the_watchdog_again(make_loop):
     loop.engage()  # clears the fault, but still no targets
     s = loop.run_ticks(5)
     assert s.fault is not None and "watchdog" in s.fault
+
+
+def test_backend_failure_stops_and_disengages(make_loop):
+    loop, backend = engaged_at_home(make_loop)
+    backend.close()
+    s = loop.run_ticks(1)
+    assert not s.engaged
+    assert s.fault.startswith("backend:") and "closed" in s.fault
+    assert s.robots["left_arm"].actual_position is None

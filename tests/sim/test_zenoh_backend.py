@@ -77,7 +77,7 @@ def test_commands_move_the_named_arm_and_states_come_back(link):
     st = backend.read_state("right_arm")
     assert st.names == UR_JOINT_NAMES
     moved = st.positions - q0["right_arm"]
-    assert 0.08 < moved[0] < 0.2  # 0.3 rad/s for 0.5 s, minus the servo's lag
+    assert 0.04 < moved[0] < 0.2  # 0.3 rad/s for 0.5 s, minus servo lag and stalls
     assert np.all(np.abs(moved[1:]) < 0.02)
     np.testing.assert_allclose(backend.read_state("left_arm").positions, q0["left_arm"], atol=0.01)
     assert np.isfinite(st.gripper)

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import pytest
 
@@ -157,18 +155,15 @@ def test_build_backend_picks_the_zenoh_backend(tmp_path):
         backend.close()
 
 
-def test_robot_sim_cli_rejects_unknown_arms_and_bad_rates():
+def test_robot_sim_cli_rejects_unknown_arms_and_bad_settings(capsys):
+    from server.cli import main
+
     for args, message in (
         (["--robots", "third_arm"], "third_arm"),
         (["--rate-hz", "0"], "rate_hz"),
         (["--zenoh-mode", "client"], "client mode needs"),
+        (["--zenoh-listen", "nonsense"], "listen/endpoints"),
     ):
-        proc = subprocess.run(
-            [sys.executable, "-m", "server.cli", "robot-sim", "--duration", "0.1", *args],
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
-        assert proc.returncode == 2, proc.stderr
-        assert message in proc.stderr
-        assert "Traceback" not in proc.stderr
+        assert main(["robot-sim", "--duration", "0.1", *args]) == 2
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err

@@ -7,6 +7,7 @@ Every wait is bounded; servers and browsers are stopped in the fixtures' teardow
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -30,6 +31,8 @@ CHROMIUM_FLAGS = [
 ]
 SCREENSHOTS = Path(__file__).resolve().parents[2] / "artifacts" / "screenshots"
 TOKEN = "web-tests-token-0123456789abcdef"
+HOME_M = (0.6, 0.3, 1.15)  # the primary's home tcp position (sim.config.HOME_TCP_M)
+DOWN_WXYZ = (0.0, 1.0, 0.0, 0.0)  # gripper pointing down
 
 
 def wait_for(predicate: Callable[[], Any], timeout_s: float, what: str, poll_s: float = 0.05):
@@ -132,35 +135,43 @@ def browser() -> Iterator[Any]:
             instance.close()
 
 
-@pytest.fixture
-def open_tab(browser: Any, stack: Stack) -> Iterator[Callable[[], Any]]:
-    """Open UI tabs (each its own browser context, like separate operators); all are closed
-    after the test and the stack is returned to a clear state."""
+def _open_tab(browser: Any, stack: Stack, contexts: list[Any]) -> Any:
+    before = set(stack.ui.server.get_clients())
+    context = browser.new_context(viewport={"width": 1100, "height": 720})
+    contexts.append(context)
+    page = context.new_page()
+    page.set_default_timeout(30_000)
+    page.goto(stack.ui.url, timeout=60_000)
+    page.get_by_role("button", name="E-STOP", exact=True).wait_for(state="visible", timeout=60_000)
+    new = wait_for(lambda: set(stack.ui.server.get_clients()) - before, 30, "the tab to connect")
+    page.client_id = next(iter(new))
+    client = stack.ui.server.get_clients()[page.client_id]
+    wait_for(lambda: client.camera.image_width > 0, 30, "the tab to report its camera")
+    return page
+
+
+@pytest.fixture(scope="package")
+def tabs(browser: Any, stack: Stack) -> Iterator[tuple[Any, Any]]:
+    """Two UI tabs, each in its own browser context (two operators), opened once: loading the
+    viser client into a software-rendered browser is the slowest step of these tests."""
     contexts: list[Any] = []
-
-    def open_one() -> Any:
-        before = set(stack.ui.server.get_clients())
-        context = browser.new_context(viewport={"width": 1100, "height": 720})
-        contexts.append(context)
-        page = context.new_page()
-        page.set_default_timeout(30_000)
-        page.goto(stack.ui.url, timeout=60_000)
-        page.get_by_role("button", name="E-STOP", exact=True).wait_for(state="visible", timeout=60_000)
-        new = wait_for(
-            lambda: set(stack.ui.server.get_clients()) - before, 30, "the tab to connect"
-        )
-        page.client_id = next(iter(new))
-        return page
-
     try:
-        yield open_one
+        yield _open_tab(browser, stack, contexts), _open_tab(browser, stack, contexts)
     finally:
         for context in contexts:
-            try:
+            # A browser already gone must not hide the test's result.
+            with contextlib.suppress(Exception):
                 context.close()
-            except Exception:  # a browser already gone must not hide the test's result
-                pass
-        stack.settle()
+
+
+@pytest.fixture
+def clear(stack: Stack) -> Iterator[Stack]:
+    """The stack disengaged, reset, nobody in control, the target home; again afterwards."""
+    stack.settle()
+    stack.services.teleop.set_primary_target(list(HOME_M), list(DOWN_WXYZ))
+    yield stack
+    stack.services.teleop.disengage()
+    stack.settle()
 
 
 def screenshot(page: Any, name: str) -> Path:

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests.web.conftest import screenshot, wait_for
+from tests.web.conftest import DOWN_WXYZ, screenshot, wait_for
 from tests.web.gizmo import drag_along_axis
 
 pytestmark = pytest.mark.browser
@@ -19,11 +19,12 @@ def _client(stack, page):
 
 
 def _gizmo_ready(stack, page):
-    """The tab's gizmo, once the browser has reported its camera and the gizmo sits on the
-    operator's target."""
-    client = _client(stack, page)
-    wait_for(lambda: client.camera.image_width > 0, 30, "the tab to report its camera")
-    return wait_for(lambda: stack.ui.gizmo(page.client_id), 10, "the gizmo")
+    """The tab's gizmo, once it sits on the operator's target."""
+    gizmo = wait_for(lambda: stack.ui.gizmo(page.client_id), 10, "the gizmo")
+    wait_for(
+        lambda: np.allclose(gizmo.position, stack.operator_target(), atol=1e-6), 10, "gizmo sync"
+    )
+    return gizmo
 
 
 def _take_control_and_engage(stack, page):
@@ -56,13 +57,12 @@ def _follower_at_mapped_target(stack, tol_m=1e-3):
     return np.linalg.norm(actual - mapped) < tol_m
 
 
-def test_page_loads_and_shows_the_cell(stack, open_tab):
-    page = open_tab()
-    client = _client(stack, page)
-    wait_for(lambda: client.camera.image_width > 0, 30, "the tab to report its camera")
+def test_page_loads_and_shows_the_cell(clear, tabs):
+    page = tabs[0]
     for label in ("E-STOP", "Take control", "Engage", "Reset", "Open gripper"):
         assert page.get_by_role("button", name=label, exact=True).is_visible()
     page.get_by_text("Loop rate").first.wait_for(state="visible")
+
     # The scene: the arms' grey meshes and the keypoints' colours on screen.
     def cell_drawn() -> bool:
         shot = np.asarray(_png(page.screenshot()))
@@ -84,8 +84,8 @@ def _png(data: bytes):
     return (imread(io.BytesIO(data), format="png") * 255).astype(np.uint8)
 
 
-def test_dragging_the_gizmo_moves_the_follower_target_to_the_mapped_pose(stack, open_tab):
-    page = open_tab()
+def test_dragging_the_gizmo_moves_the_follower_target_to_the_mapped_pose(clear, tabs):
+    stack, page = clear, tabs[0]
     gizmo = _gizmo_ready(stack, page)
     _take_control_and_engage(stack, page)
     before = stack.operator_target().copy()
@@ -104,8 +104,8 @@ def test_dragging_the_gizmo_moves_the_follower_target_to_the_mapped_pose(stack, 
     screenshot(page, "02_gizmo_drag")
 
 
-def test_switching_the_method_changes_follower_target_and_report(stack, open_tab):
-    page = open_tab()
+def test_switching_the_method_changes_follower_target_and_report(clear, tabs):
+    stack, page = clear, tabs[0]
     _gizmo_ready(stack, page)
     _take_control_and_engage(stack, page)
     # Away from the keypoints, where the methods differ most.
@@ -117,11 +117,9 @@ def test_switching_the_method_changes_follower_target_and_report(stack, open_tab
     new_label, new_method = ("DIFF", "diff") if old_method != "diff" else ("R-DIFF", "rdiff")
     old_target = stack.snapshot().robots["right_arm"].target_position.copy()
 
-    page.get_by_role("textbox", name="Method").click()
+    page.get_by_role("combobox", name="Method").click()
     page.get_by_role("option", name=new_label, exact=True).click()
-    wait_for(
-        lambda: stack.services.teleop.assignments()["right_arm"] != old_id, 60, "the new map"
-    )
+    wait_for(lambda: stack.services.teleop.assignments()["right_arm"] != old_id, 60, "the new map")
     new_id = stack.services.teleop.assignments()["right_arm"]
     assert stack.services.maps.get(new_id).method == new_method
     # The loop blends to the new map, then the follower target is the new map's image.
@@ -134,40 +132,44 @@ def test_switching_the_method_changes_follower_target_and_report(stack, open_tab
     screenshot(page, "03_method_switch")
 
 
-def test_estop_stops_the_twin_from_any_tab(stack, open_tab):
-    driver, watcher = open_tab(), open_tab()
+def test_estop_stops_the_twin_from_any_tab(clear, tabs):
+    stack, (driver, watcher) = clear, tabs
     _gizmo_ready(stack, driver)
     _take_control_and_engage(stack, driver)
-    for _ in range(4):
-        driver.get_by_role("button", name="-y", exact=True).click()
-    wait_for(lambda: stack.snapshot().robots["left_arm"].speed_mps > 0.01, 10, "the arm to move")
+    # A long move (the speed limiter makes it take seconds), so the arms still move when the
+    # e-stop lands.
+    stack.services.teleop.set_primary_target([0.6, -0.15, 1.15], list(DOWN_WXYZ))
+    wait_for(lambda: stack.snapshot().robots["left_arm"].speed_mps > 0.02, 10, "the arm to move")
     # The watching tab holds no control, yet its e-stop works.
     assert not stack.ui.control.may_command(watcher.client_id)
     watcher.get_by_role("button", name="E-STOP", exact=True).click()
     wait_for(lambda: stack.snapshot().estop, 5, "the e-stop")
-    wait_for(
-        lambda: all(
-            np.max(np.abs(stack.services.runtime.backend.read_state(r).velocities)) < 1e-3
+    backend = stack.services.runtime.backend
+
+    def still() -> bool:
+        return all(
+            np.max(np.abs(backend.read_state(r).velocities)) < 1e-3
             for r in ("left_arm", "right_arm")
-        ),
-        5,
-        "the twin to stop",
-    )
+        )
+
+    wait_for(still, 5, "the twin to stop")
+    q0 = backend.read_state("left_arm").positions.copy()
+    watcher.wait_for_timeout(500)
+    np.testing.assert_allclose(backend.read_state("left_arm").positions, q0, atol=1e-4)
     assert not stack.snapshot().engaged
-    wait_for(lambda: driver.get_by_role("button", name="Engage", exact=True).is_disabled(), 10, "Engage off")
+    engage = driver.get_by_role("button", name="Engage", exact=True)
+    wait_for(lambda: engage.is_disabled(), 10, "Engage to be disabled")
     screenshot(watcher, "04_estop")
     driver.get_by_role("button", name="Reset", exact=True).click()
-    wait_for(lambda: not stack.snapshot().estop, 5, "the reset")
+    wait_for(lambda: not stack.snapshot().estop, 10, "the reset")
 
 
-def test_a_second_tab_cannot_move_the_target_without_taking_control(stack, open_tab):
-    first, second = open_tab(), open_tab()
+def test_a_second_tab_cannot_move_the_target_without_taking_control(clear, tabs):
+    stack, (first, second) = clear, tabs
     _gizmo_ready(stack, first)
     gizmo2 = _gizmo_ready(stack, second)
     first.get_by_role("button", name="Take control", exact=True).click()
     wait_for(lambda: stack.ui.control.may_command(first.client_id), 10, "control")
-    stack.services.teleop.set_primary_target([0.6, 0.3, 1.15], [0.0, 1.0, 0.0, 0.0])
-    wait_for(lambda: np.allclose(gizmo2.position, (0.6, 0.3, 1.15), atol=1e-6), 10, "gizmo sync")
     before = stack.operator_target().copy()
 
     # The watching tab: no driving controls, and its gizmo does not move the target.

@@ -1,0 +1,306 @@
+"""`replica bench mapping`: every method on the paper's protocols, beside the paper's numbers.
+
+For each protocol (`server.bench.mapping_protocols.PROTOCOLS`) and each method of
+`mapping.METHODS`, every environment is fitted with the method's defaults; a `MappingError`
+counts as a failed environment (never a crash). Per method it reports: success rate (eq.
+F_position < 5 mm, failed fits count as failures), error mean / max [mm] (mean and max over the
+successful fits of eq. F_position, the paper's "Positional Error"; `keypoint_error_max_mm` is
+the worst single keypoint), RBF iterations, max gradient (median, max over environments), the
+gradient ratio to the keypoints' Lipschitz lower bound, min det and the share of environments
+that fold (det not of one sign on the grid) or reverse orientation, fit time (median, p95 [ms]),
+single-pose evaluation (position + orientation, median [us]) and batch throughput [points/s].
+A `speed` section times DIFF maps of exactly 30 (single pose) and 10 (batch) compositions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+import warnings
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from server.bench.report import add_output_arguments, format_table, write_json
+
+SUCCESS_MM = 5.0
+_POSE_CALLS = 200
+_BATCH_POINTS = 20_000
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--protocols", default=None, help="comma-separated protocols (default: all)"
+    )
+    parser.add_argument(
+        "--methods", default=None, help="comma-separated methods (default: all of mapping.METHODS)"
+    )
+    parser.add_argument(
+        "--envs", type=int, default=None, help="at most N environments per protocol (evenly spread)"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the generated layouts")
+    parser.add_argument("--no-speed", action="store_true", help="skip the speed section")
+    add_output_arguments(parser)
+
+
+def _split(value: str | None, known: Sequence[str], what: str) -> list[str]:
+    from mapping import MappingError
+
+    if value is None:
+        return list(known)
+    names = [v.strip() for v in value.split(",") if v.strip()]
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise MappingError(f"--{what}: unknown {', '.join(unknown)} (known: {', '.join(known)})")
+    return names
+
+
+def _subset(envs: list[Any], n: int | None) -> list[Any]:
+    if n is None or n >= len(envs):
+        return envs
+    if n <= 0:
+        return []
+    idx = np.unique(np.linspace(0, len(envs) - 1, n).round().astype(int))
+    return [envs[i] for i in idx]
+
+
+def _time_pose(m: Any, p: np.ndarray, q: np.ndarray, calls: int = _POSE_CALLS) -> float:
+    m.pose(p, q)
+    ts = np.empty(calls)
+    for i in range(calls):
+        t0 = time.perf_counter()
+        m.pose(p, q)
+        ts[i] = time.perf_counter() - t0
+    return float(np.median(ts) * 1e6)
+
+
+def _time_batch(m: Any, lo: np.ndarray, hi: np.ndarray, n: int = _BATCH_POINTS) -> float:
+    P = np.random.default_rng(0).uniform(lo, hi, (n, 3))
+    m.position(P[:10])
+    best = math.inf
+    for _ in range(3):
+        t0 = time.perf_counter()
+        m.position(P)
+        best = min(best, time.perf_counter() - t0)
+    return n / best
+
+
+def _finite(xs: list[float]) -> list[float]:
+    return [x for x in xs if x is not None and math.isfinite(x)]
+
+
+def _median(xs: list[float]) -> float | None:
+    xs = _finite(xs)
+    return float(np.median(xs)) if xs else None
+
+
+def _max(xs: list[float]) -> float | None:
+    xs = _finite(xs)
+    return float(np.max(xs)) if xs else None
+
+
+def run_method(method: str, envs: list[Any], *, timing: bool = True) -> dict[str, Any]:
+    """Fit every environment with one method; aggregate the columns."""
+    import mapping
+
+    rows: list[dict[str, Any]] = []
+    failures: list[str] = []
+    for env in envs:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                t0 = time.perf_counter()
+                m = mapping.fit(
+                    method, env.src, env.dst, src_wxyz=env.src_wxyz, dst_wxyz=env.dst_wxyz
+                )
+                fit_s = time.perf_counter() - t0
+                q = mapping.quality(m, env.lo, env.hi, spacing=env.spacing_m)
+        except mapping.MappingError as exc:
+            failures.append(f"{env.name}: {exc}")
+            continue
+        r = m.report
+        row = {
+            "env": env.name,
+            "error_mm": r.error_mean_m * 1e3,
+            "keypoint_error_max_mm": r.error_max_m * 1e3,
+            "iterations": r.iterations,
+            "max_gradient": q.max_gradient,
+            "gradient_ratio": q.gradient_ratio,
+            "lipschitz_lower_bound": q.lipschitz_lower_bound,
+            "min_det": q.min_det,
+            "folds": q.folds,
+            "reversing": q.orientation_reversing,
+            "fit_ms": fit_s * 1e3,
+        }
+        if timing:
+            p = 0.5 * (np.asarray(env.lo) + np.asarray(env.hi))
+            row["eval_us"] = _time_pose(m, p, np.array([1.0, 0.0, 0.0, 0.0]))
+            row["batch_points_per_s"] = _time_batch(m, np.asarray(env.lo), np.asarray(env.hi))
+        rows.append(row)
+    n = len(envs)
+    ok = [r for r in rows if r["error_mm"] < SUCCESS_MM]
+    col = lambda key, rs=rows: [r[key] for r in rs if key in r]  # noqa: E731
+    fit_ms = col("fit_ms")
+    return {
+        "n_envs": n,
+        "n_failed": len(failures),
+        "success_rate": (len(ok) / n) if n else None,
+        "error_mean_mm": float(np.mean(col("error_mm"))) if rows else None,
+        "error_max_mm": _max(col("error_mm")),
+        "keypoint_error_max_mm": _max(col("keypoint_error_max_mm")),
+        "iterations_mean": float(np.mean(col("iterations"))) if rows else None,
+        "max_gradient_median": _median(col("max_gradient")),
+        "max_gradient_max": _max(col("max_gradient")),
+        "gradient_ratio_median": _median(col("gradient_ratio")),
+        "gradient_ratio_max": _max(col("gradient_ratio")),
+        "lipschitz_lower_bound_median": _median(col("lipschitz_lower_bound")),
+        "min_det": (min(_finite(col("min_det"))) if _finite(col("min_det")) else None),
+        "fold_rate": (sum(bool(r["folds"]) for r in rows) / len(rows)) if rows else None,
+        "reversing_rate": (sum(bool(r["reversing"]) for r in rows) / len(rows)) if rows else None,
+        "fit_ms_median": _median(fit_ms),
+        "fit_ms_p95": float(np.percentile(fit_ms, 95)) if fit_ms else None,
+        "eval_us_median": _median(col("eval_us")),
+        "batch_points_per_s": _median(col("batch_points_per_s")),
+        "failures": failures[:5],
+        "per_env": rows,
+    }
+
+
+def speed_section() -> dict[str, Any]:
+    """DIFF maps of exactly 30 and 10 compositions (with orientations) timed for the targets."""
+    import mapping
+
+    rng = np.random.default_rng(12345)
+    src = rng.uniform(0.1, 0.6, (8, 3))
+    dst = rng.uniform(0.1, 0.6, (8, 3))
+    sq = rng.normal(size=(8, 4))
+    dq = rng.normal(size=(8, 4))
+    out: dict[str, Any] = {}
+    for n_steps, key in ((30, "pose30"), (10, "batch10")):
+        m = mapping.fit(
+            "diff",
+            src,
+            dst,
+            src_wxyz=sq,
+            dst_wxyz=dq,
+            tol_m=1e-9,
+            tol_rad=1e-9,
+            max_iterations=n_steps,
+        )
+        p = np.array([0.35, 0.35, 0.35])
+        q = np.array([1.0, 0.0, 0.0, 0.0])
+        out[key] = {
+            "compositions": m.report.iterations,
+            "orientation_compositions": m.report.orientation_iterations,
+            "eval_us_median": _time_pose(m, p, q, calls=2000),
+            "batch_points_per_s": _time_batch(m, np.full(3, 0.1), np.full(3, 0.6), n=200_000),
+        }
+    return out
+
+
+_HEADERS = [
+    "method",
+    "ok%",
+    "err mm",
+    "err max",
+    "iters",
+    "grad med",
+    "grad max",
+    "ratio",
+    "min det",
+    "fold%",
+    "rev%",
+    "fit ms",
+    "p95",
+    "eval us",
+    "batch pt/s",
+    "failed",
+]
+
+
+def _pct(x: float | None) -> float | None:
+    return None if x is None else 100.0 * x
+
+
+def _table(name: str, desc: str, res: dict[str, Any], paper: dict[str, dict[str, float]]) -> str:
+    rows = []
+    for method, r in res.items():
+        rows.append(
+            [
+                method,
+                _pct(r["success_rate"]),
+                r["error_mean_mm"],
+                r["error_max_mm"],
+                r["iterations_mean"],
+                r["max_gradient_median"],
+                r["max_gradient_max"],
+                r["gradient_ratio_median"],
+                r["min_det"],
+                _pct(r["fold_rate"]),
+                _pct(r["reversing_rate"]),
+                r["fit_ms_median"],
+                r["fit_ms_p95"],
+                r["eval_us_median"],
+                r["batch_points_per_s"],
+                r["n_failed"],
+            ]
+        )
+    text = format_table(_HEADERS, rows, title=f"== {name}: {desc} ==")
+    if paper:
+        prow = []
+        for metric, by_method in paper.items():
+            for method, value in by_method.items():
+                ours = res.get(method, {}).get(metric)
+                if metric == "success_rate":
+                    value, ours = _pct(value), _pct(ours)
+                prow.append([metric, method, value, ours])
+        text += "\n" + format_table(
+            ["metric", "method", "paper", "replica"], prow, title="   beside the paper"
+        )
+    return text
+
+
+def run(args: argparse.Namespace) -> int:
+    import mapping
+    from mapping import _kernels
+    from server.bench.mapping_protocols import PROTOCOLS
+
+    protocols = _split(args.protocols, list(PROTOCOLS), "protocols")
+    methods = _split(args.methods, list(mapping.METHODS), "methods")
+    warm = _kernels.warmup()
+    results: dict[str, Any] = {"protocols": {}, "paper": {}, "descriptions": {}}
+    for name in protocols:
+        proto = PROTOCOLS[name]
+        envs = _subset(list(proto.make(args.seed)), args.envs)
+        res = {}
+        for method in methods:
+            res[method] = run_method(method, envs)
+        results["protocols"][name] = res
+        results["paper"][name] = proto.paper
+        results["descriptions"][name] = proto.description
+        print(_table(name, proto.description, res, proto.paper), flush=True)
+        print()
+    if not args.no_speed:
+        sp = speed_section()
+        results["speed"] = sp
+        print(
+            format_table(
+                ["map", "compositions", "pose us (median)", "batch points/s"],
+                [
+                    [k, v["compositions"], v["eval_us_median"], v["batch_points_per_s"]]
+                    for k, v in sp.items()
+                ],
+                title="== speed: DIFF maps with orientation ==",
+            )
+        )
+    results["settings"] = {
+        "seed": args.seed,
+        "envs": args.envs,
+        "methods": methods,
+        "success_mm": SUCCESS_MM,
+        "kernel_warmup_s": warm,
+    }
+    write_json(args.json, "mapping", results)
+    return 0
