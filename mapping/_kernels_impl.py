@@ -383,65 +383,137 @@ def pose_one(
 
 
 @njit(cache=True)
-def ta_objective(A, W, G, eps2):
-    """F_TA and gradient (see mapping.tadiff._objective, the numpy reference)."""
+def _mat3(A, B, out):
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+
+
+@njit(cache=True)
+def ta_objective_into(A, W, G, eps2, g, work):
+    """F_TA into the return value and its gradient into g (9,); work is (13, 3, 3) scratch.
+    Mirrors mapping.tadiff._objective (the numpy reference)."""
     ax, ay, az = A[0], A[1], A[2]
     sxy, sxz, syz = A[3], A[4], A[5]
     cf, sf = math.cos(A[6]), math.sin(A[6])
     ct, st = math.cos(A[7]), math.sin(A[7])
     cs, ss = math.cos(A[8]), math.sin(A[8])
-    Rx = np.array([[1.0, 0.0, 0.0], [0.0, cf, -sf], [0.0, sf, cf]])
-    Ry = np.array([[ct, 0.0, st], [0.0, 1.0, 0.0], [-st, 0.0, ct]])
-    Rz = np.array([[cs, -ss, 0.0], [ss, cs, 0.0], [0.0, 0.0, 1.0]])
-    dRx = np.array([[0.0, 0.0, 0.0], [0.0, -sf, -cf], [0.0, cf, -sf]])
-    dRy = np.array([[-st, 0.0, ct], [0.0, 0.0, 0.0], [-ct, 0.0, -st]])
-    dRz = np.array([[-ss, -cs, 0.0], [cs, -ss, 0.0], [0.0, 0.0, 0.0]])
-    Sh = np.array([[1.0, sxy, sxz], [0.0, 1.0, syz], [0.0, 0.0, 1.0]])
-    S = np.array([[ax, 0.0, 0.0], [0.0, ay, 0.0], [0.0, 0.0, az]])
-    RyRx = Ry @ Rx
-    Rot = Rz @ RyRx
-    ShRot = Sh @ Rot
-    SSh = S @ Sh
-    M = S @ ShRot
+    Rx, Ry, Rz = work[0], work[1], work[2]
+    dRx, dRy, dRz = work[3], work[4], work[5]
+    Rx[:, :] = 0.0
+    Rx[0, 0] = 1.0
+    Rx[1, 1] = cf
+    Rx[1, 2] = -sf
+    Rx[2, 1] = sf
+    Rx[2, 2] = cf
+    Ry[:, :] = 0.0
+    Ry[0, 0] = ct
+    Ry[0, 2] = st
+    Ry[1, 1] = 1.0
+    Ry[2, 0] = -st
+    Ry[2, 2] = ct
+    Rz[:, :] = 0.0
+    Rz[0, 0] = cs
+    Rz[0, 1] = -ss
+    Rz[1, 0] = ss
+    Rz[1, 1] = cs
+    Rz[2, 2] = 1.0
+    dRx[:, :] = 0.0
+    dRx[1, 1] = -sf
+    dRx[1, 2] = -cf
+    dRx[2, 1] = cf
+    dRx[2, 2] = -sf
+    dRy[:, :] = 0.0
+    dRy[0, 0] = -st
+    dRy[0, 2] = ct
+    dRy[2, 0] = -ct
+    dRy[2, 2] = -st
+    dRz[:, :] = 0.0
+    dRz[0, 0] = -ss
+    dRz[0, 1] = -cs
+    dRz[1, 0] = cs
+    dRz[1, 1] = -ss
+    RyRx, Rot, T1, T2 = work[6], work[7], work[8], work[9]
+    ShRot, M = work[10], work[11]
+    _mat3(Ry, Rx, RyRx)
+    _mat3(Rz, RyRx, Rot)
+    # ShRot = Sh @ Rot with Sh = [[1, sxy, sxz], [0, 1, syz], [0, 0, 1]]
+    for j in range(3):
+        ShRot[0, j] = Rot[0, j] + sxy * Rot[1, j] + sxz * Rot[2, j]
+        ShRot[1, j] = Rot[1, j] + syz * Rot[2, j]
+        ShRot[2, j] = Rot[2, j]
+        M[0, j] = ax * ShRot[0, j]
+        M[1, j] = ay * ShRot[1, j]
+        M[2, j] = az * ShRot[2, j]
     K = W.shape[0]
-    Gm = np.zeros((3, 3))
+    g00 = g01 = g02 = g10 = g11 = g12 = g20 = g21 = g22 = 0.0
     f = 0.0
     for k in range(K):
-        r0 = M[0, 0] * W[k, 0] + M[0, 1] * W[k, 1] + M[0, 2] * W[k, 2] - G[k, 0]
-        r1 = M[1, 0] * W[k, 0] + M[1, 1] * W[k, 1] + M[1, 2] * W[k, 2] - G[k, 1]
-        r2 = M[2, 0] * W[k, 0] + M[2, 1] * W[k, 1] + M[2, 2] * W[k, 2] - G[k, 2]
+        w0 = W[k, 0]
+        w1 = W[k, 1]
+        w2 = W[k, 2]
+        r0 = M[0, 0] * w0 + M[0, 1] * w1 + M[0, 2] * w2 - G[k, 0]
+        r1 = M[1, 0] * w0 + M[1, 1] * w1 + M[1, 2] * w2 - G[k, 1]
+        r2 = M[2, 0] * w0 + M[2, 1] * w1 + M[2, 2] * w2 - G[k, 2]
         nr = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2 + eps2)
         f += nr
-        for j in range(3):
-            Gm[0, j] += r0 / nr * W[k, j]
-            Gm[1, j] += r1 / nr * W[k, j]
-            Gm[2, j] += r2 / nr * W[k, j]
-    f /= K
-    Gm /= K
-    g = np.zeros(9)
-    for i in range(3):
-        for j in range(3):
-            g[i] += Gm[i, j] * ShRot[i, j]
-    # d M / d s = S (e_a e_b^T) Rot: row a of S times row b of Rot
-    D1 = np.zeros((3, 3))
-    D2 = np.zeros((3, 3))
-    D3 = np.zeros((3, 3))
+        u0 = r0 / nr
+        u1 = r1 / nr
+        u2 = r2 / nr
+        g00 += u0 * w0
+        g01 += u0 * w1
+        g02 += u0 * w2
+        g10 += u1 * w0
+        g11 += u1 * w1
+        g12 += u1 * w2
+        g20 += u2 * w0
+        g21 += u2 * w1
+        g22 += u2 * w2
+    inv = 1.0 / K
+    Gm = work[12]
+    Gm[0, 0] = g00 * inv
+    Gm[0, 1] = g01 * inv
+    Gm[0, 2] = g02 * inv
+    Gm[1, 0] = g10 * inv
+    Gm[1, 1] = g11 * inv
+    Gm[1, 2] = g12 * inv
+    Gm[2, 0] = g20 * inv
+    Gm[2, 1] = g21 * inv
+    Gm[2, 2] = g22 * inv
+    for i in range(9):
+        g[i] = 0.0
     for j in range(3):
-        D1[0, j] = ax * Rot[1, j]
-        D2[0, j] = ax * Rot[2, j]
-        D3[1, j] = ay * Rot[2, j]
-    E6 = SSh @ Rz @ Ry @ dRx
-    E7 = SSh @ Rz @ dRy @ Rx
-    E8 = SSh @ dRz @ RyRx
-    for i in range(3):
+        g[0] += Gm[0, j] * ShRot[0, j]
+        g[1] += Gm[1, j] * ShRot[1, j]
+        g[2] += Gm[2, j] * ShRot[2, j]
+        g[3] += Gm[0, j] * ax * Rot[1, j]
+        g[4] += Gm[0, j] * ax * Rot[2, j]
+        g[5] += Gm[1, j] * ay * Rot[2, j]
+    # d M / d angle = S Sh dRot; with X = dRot, (S Sh X)_ij = s_i (Sh X)_ij
+    for e in range(3):
+        if e == 0:
+            _mat3(Ry, dRx, T1)
+            _mat3(Rz, T1, T2)
+        elif e == 1:
+            _mat3(dRy, Rx, T1)
+            _mat3(Rz, T1, T2)
+        else:
+            _mat3(dRz, RyRx, T2)
+        acc = 0.0
         for j in range(3):
-            gm = Gm[i, j]
-            g[3] += gm * D1[i, j]
-            g[4] += gm * D2[i, j]
-            g[5] += gm * D3[i, j]
-            g[6] += gm * E6[i, j]
-            g[7] += gm * E7[i, j]
-            g[8] += gm * E8[i, j]
+            acc += Gm[0, j] * ax * (T2[0, j] + sxy * T2[1, j] + sxz * T2[2, j])
+            acc += Gm[1, j] * ay * (T2[1, j] + syz * T2[2, j])
+            acc += Gm[2, j] * az * T2[2, j]
+        g[6 + e] = acc
+    return f / K
+
+
+@njit(cache=True)
+def ta_objective(A, W, G, eps2):
+    """F_TA and its gradient (allocating wrapper of ta_objective_into)."""
+    g = np.empty(9)
+    work = np.empty((13, 3, 3))
+    f = ta_objective_into(A, W, G, eps2, g, work)
     return f, g
 
 
@@ -450,33 +522,46 @@ def ta_minimize(A0, lo, hi, W, G, eps2, maxiter, gtol, ftol):
     """Minimise F_TA over the box [lo, hi] (Table I's ranges) by BFGS on the bound-free
     parameters z with A = c + r sin(z) (c, r the box centre and half-width): a bounded
     quasi-Newton method whose iterates never leave the box. A0 is moved 2 % inside the box
-    (at a bound, dA/dz = 0 would hold a parameter there). Returns (A, f, evaluations)."""
+    (at a bound, dA/dz = 0 would hold a parameter there). Returns (A, f, evaluations).
+    Mirrors mapping.tadiff.minimize_box."""
     n = A0.shape[0]
     c = 0.5 * (lo + hi)
     r = 0.5 * (hi - lo)
     z = np.empty(n)
+    zn = np.empty(n)
+    x = np.empty(n)
+    g = np.empty(n)
+    gn = np.empty(n)
+    gx = np.empty(n)
+    d = np.empty(n)
+    s = np.empty(n)
+    y = np.empty(n)
+    Hy = np.empty(n)
+    work = np.empty((13, 3, 3))
     for i in range(n):
         a = min(max(A0[i], lo[i] + 0.02 * (hi[i] - lo[i])), hi[i] - 0.02 * (hi[i] - lo[i]))
         z[i] = math.asin(max(-1.0, min(1.0, (a - c[i]) / r[i])))
-    x = c + r * np.sin(z)
-    f, gx = ta_objective(x, W, G, eps2)
-    g = gx * r * np.cos(z)
+        x[i] = c[i] + r[i] * math.sin(z[i])
+    f = ta_objective_into(x, W, G, eps2, gx, work)
+    for i in range(n):
+        g[i] = gx[i] * r[i] * math.cos(z[i])
     nfev = 1
     H = np.eye(n)
     first = True
-    d = np.empty(n)
     for _ in range(maxiter):
         dg = 0.0
         for i in range(n):
-            d[i] = 0.0
+            acc = 0.0
             for j in range(n):
-                d[i] -= H[i, j] * g[j]
-            dg += d[i] * g[i]
+                acc -= H[i, j] * g[j]
+            d[i] = acc
+            dg += acc * g[i]
         if dg >= 0.0:
-            H = np.eye(n)
+            H[:, :] = 0.0
             first = True
             dg = 0.0
             for i in range(n):
+                H[i, i] = 1.0
                 d[i] = -g[i]
                 dg += d[i] * g[i]
         t = 1.0
@@ -487,12 +572,12 @@ def ta_minimize(A0, lo, hi, W, G, eps2, maxiter, gtol, ftol):
             if dn > 0.1:
                 t = 0.1 / dn
         accepted = False
-        zn = z
         fn = f
-        gxn = gx
         for _ls in range(40):
-            zn = z + t * d
-            fn, gxn = ta_objective(c + r * np.sin(zn), W, G, eps2)
+            for i in range(n):
+                zn[i] = z[i] + t * d[i]
+                x[i] = c[i] + r[i] * math.sin(zn[i])
+            fn = ta_objective_into(x, W, G, eps2, gx, work)
             nfev += 1
             if fn <= f + 1e-4 * t * dg:
                 accepted = True
@@ -500,34 +585,41 @@ def ta_minimize(A0, lo, hi, W, G, eps2, maxiter, gtol, ftol):
             t *= 0.5
         if not accepted:
             break
-        gn = gxn * r * np.cos(zn)
-        s = zn - z
-        y = gn - g
         sy = 0.0
         yy = 0.0
         for i in range(n):
+            gn[i] = gx[i] * r[i] * math.cos(zn[i])
+            s[i] = zn[i] - z[i]
+            y[i] = gn[i] - g[i]
             sy += s[i] * y[i]
             yy += y[i] * y[i]
         if sy > 1e-16:
             if first:
-                H = np.eye(n) * (sy / yy)
+                H[:, :] = 0.0
+                for i in range(n):
+                    H[i, i] = sy / yy
                 first = False
-            Hy = H @ y
             yHy = 0.0
             for i in range(n):
-                yHy += y[i] * Hy[i]
+                acc = 0.0
+                for j in range(n):
+                    acc += H[i, j] * y[j]
+                Hy[i] = acc
+                yHy += y[i] * acc
             for i in range(n):
                 for j in range(n):
                     H[i, j] += ((sy + yHy) * s[i] * s[j]) / (sy * sy) - (
                         Hy[i] * s[j] + s[i] * Hy[j]
                     ) / sy
         f_old = f
-        z = zn
-        f = fn
-        g = gn
         gmax = 0.0
         for i in range(n):
+            z[i] = zn[i]
+            g[i] = gn[i]
             gmax = max(gmax, abs(g[i]))
+        f = fn
         if f_old - f <= ftol or gmax < gtol:
             break
-    return c + r * np.sin(z), f, nfev
+    for i in range(n):
+        x[i] = c[i] + r[i] * math.sin(z[i])
+    return x, f, nfev

@@ -9,6 +9,7 @@ See `mapping/README.md`, "Adding a method".
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
@@ -139,6 +140,9 @@ class Map:
 
     def position(self, p: Any) -> np.ndarray:
         """Mapped position(s): `(3,)` -> `(3,)`, `(N, 3)` -> `(N, 3)` [m]."""
+        p1 = _fast_vec(p, 3)
+        if p1 is not None:
+            return self._position1(p1)
         P, single = validate.as_points("p", p)
         if single:
             return self._position1(P[0])
@@ -159,6 +163,13 @@ class Map:
 
     def pose(self, p: Any, wxyz: Any) -> tuple[np.ndarray, np.ndarray]:
         """Mapped position and orientation together (one pass for a single pose)."""
+        p1 = _fast_vec(p, 3)
+        q1 = _fast_vec(wxyz, 4)
+        if p1 is not None and q1 is not None:
+            n = math.sqrt(q1[0] * q1[0] + q1[1] * q1[1] + q1[2] * q1[2] + q1[3] * q1[3])
+            if n >= validate.ZERO_QUAT_TOL:
+                pos, q = self._pose1(p1, q1 / n)
+                return pos, (-q if q[0] < 0 else q)
         P, single_p = validate.as_points("p", p)
         Q, single_q = validate.as_quats("wxyz", wxyz)
         if single_p != single_q or P.shape[0] != Q.shape[0]:
@@ -245,6 +256,13 @@ class Map:
             f"<{type(self).__name__} method={self.method!r} K={self.src.shape[0]} "
             f"iterations={r.iterations} error_max={r.error_max_m * 1e3:.3g} mm>"
         )
+
+
+def _fast_vec(v: Any, n: int) -> np.ndarray | None:
+    """`v` itself if it is a finite float64 ndarray of shape (n,) (the control loop's hot
+    path skips the general validation), else None."""
+    ok = type(v) is np.ndarray and v.shape == (n,) and v.dtype == np.float64
+    return v if ok and math.isfinite(float(v.sum())) else None
 
 
 def _newton_inverse(

@@ -28,6 +28,17 @@ from server.bench.report import add_output_arguments, format_table, write_json
 SUCCESS_MM = 5.0
 _POSE_CALLS = 200
 _BATCH_POINTS = 20_000
+#: environments per protocol and method whose evaluation speed is timed
+_TIMED_ENVS = 10
+
+#: extra rows: the paper's own choices where replica's defaults differ (name -> method, options)
+VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
+    "diff:no-backtrack": ("diff", {"backtrack": False}),
+    "rdiff:no-backtrack": ("rdiff", {"backtrack": False}),
+    "rdiff:origin": ("rdiff", {"center": "origin"}),
+    "tadiff:paper-twist": ("tadiff", {"twist": "paper"}),
+    "tadiff:no-reflections": ("tadiff", {"reflections": False}),
+}
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -101,19 +112,25 @@ def _max(xs: list[float]) -> float | None:
     return float(np.max(xs)) if xs else None
 
 
-def run_method(method: str, envs: list[Any], *, timing: bool = True) -> dict[str, Any]:
-    """Fit every environment with one method; aggregate the columns."""
+def run_method(name: str, envs: list[Any], *, timing: bool = True) -> dict[str, Any]:
+    """Fit every environment with one method (or variant); aggregate the columns."""
     import mapping
 
+    method, options = VARIANTS.get(name, (name, {}))
     rows: list[dict[str, Any]] = []
     failures: list[str] = []
-    for env in envs:
+    for i_env, env in enumerate(envs):
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 t0 = time.perf_counter()
                 m = mapping.fit(
-                    method, env.src, env.dst, src_wxyz=env.src_wxyz, dst_wxyz=env.dst_wxyz
+                    method,
+                    env.src,
+                    env.dst,
+                    src_wxyz=env.src_wxyz,
+                    dst_wxyz=env.dst_wxyz,
+                    **options,
                 )
                 fit_s = time.perf_counter() - t0
                 q = mapping.quality(m, env.lo, env.hi, spacing=env.spacing_m)
@@ -134,7 +151,7 @@ def run_method(method: str, envs: list[Any], *, timing: bool = True) -> dict[str
             "reversing": q.orientation_reversing,
             "fit_ms": fit_s * 1e3,
         }
-        if timing:
+        if timing and i_env < _TIMED_ENVS:
             p = 0.5 * (np.asarray(env.lo) + np.asarray(env.hi))
             row["eval_us"] = _time_pose(m, p, np.array([1.0, 0.0, 0.0, 0.0]))
             row["batch_points_per_s"] = _time_batch(m, np.asarray(env.lo), np.asarray(env.hi))
@@ -268,7 +285,7 @@ def run(args: argparse.Namespace) -> int:
     from server.bench.mapping_protocols import PROTOCOLS
 
     protocols = _split(args.protocols, list(PROTOCOLS), "protocols")
-    methods = _split(args.methods, list(mapping.METHODS), "methods")
+    methods = _split(args.methods, [*mapping.METHODS, *VARIANTS], "methods")
     warm = _kernels.warmup()
     results: dict[str, Any] = {"protocols": {}, "paper": {}, "descriptions": {}}
     for name in protocols:

@@ -8,8 +8,9 @@ protocols of the certified method) when that module exists.
   x, y and z: a 3 x 3 x 3 lattice of 27 points per target (the target at its centre), 108
   keypoints in all. The paper does not give the layouts; here the primary targets are 4 points
   uniform in [0.1, 0.6]^3 (at least 0.15 m apart) and each of the 3 follower environments
-  ("planes") is the same layout turned as a rigid body about its centroid by 30, 60 and 90
-  degrees about a tilted axis and shifted by 5 cm, with each target's lattice turned with it.
+  ("planes") is the same layout turned about its centroid by 30, 60 and 90 degrees about a
+  tilted axis, each target then moved 3 cm and spun up to 15 degrees about itself, its
+  lattice carried along rigidly (so no affine map fits it).
   Gradient grid: the source keypoints' bounding box padded by 0.05 m.
 - `sim2` (Simulation 2): 100 environments, K = 4; the goal keypoints are uniform in
   [0.1, 0.6]^3 as in the paper, and so are the primary keypoints (independently: the paper
@@ -113,12 +114,18 @@ def sim1(seed: int = 0) -> list[Environment]:
     src = (targets[:, None, :] + offsets[None]).reshape(-1, 3)
     centre = targets.mean(axis=0)
     axis = np.array([0.3, -0.2, 1.0])
-    shift = np.array([0.05, 0.0, 0.0])
     envs = []
     for i, deg in enumerate((30.0, 60.0, 90.0)):
         R = _rotation(axis, math.radians(deg))
-        dst = (src - centre) @ R.T + centre + shift
-        envs.append(_env(f"plane{i + 1}-{int(deg)}deg", src, dst))
+        parts = []
+        for t in targets:
+            # each target: carried by the turned layout, moved 3 cm, spun up to 15 degrees
+            move = rng.normal(size=3)
+            move *= 0.03 / np.linalg.norm(move)
+            spin = _rotation(rng.normal(size=3), math.radians(rng.uniform(-15.0, 15.0)))
+            t_new = (t - centre) @ R.T + centre + move
+            parts.append(t_new + offsets @ (R @ spin).T)
+        envs.append(_env(f"plane{i + 1}-{int(deg)}deg", src, np.concatenate(parts)))
     return envs
 
 

@@ -126,10 +126,10 @@ def test_bounded_optimiser_kernel_matches_python():
     W, G = rng.normal(size=(4, 3)) * 0.2, rng.normal(size=(4, 3)) * 0.2
     A0 = np.array([1.0, 1, 1, 0, 0, 0, 0, 0, 0])
     for it in (1, 3, 8):
-        xk, fk, nk = _kernels.ta_minimize(
+        xk, _, nk = _kernels.ta_minimize(
             A0, tadiff._LO, tadiff._HI, W, G, tadiff._EPS2, it, 1e-10, 1e-10
         )
-        xp, fp, n_p = tadiff.minimize_box(A0, W, G, maxiter=it)
+        xp, _, n_p = tadiff.minimize_box(A0, W, G, maxiter=it)
         np.testing.assert_allclose(xk, xp, atol=1e-9)
         assert nk == n_p
     for seed in range(3):
