@@ -8,6 +8,7 @@
 See mapping/README.md.
 """
 
+from mapping._kernels import warmup
 from mapping.api import METHODS, fit
 from mapping.auto import choose_method
 from mapping.base import FitReport, Map
@@ -31,4 +32,5 @@ __all__ = [
     "from_dict",
     "quality",
     "register_kind",
+    "warmup",
 ]

@@ -118,4 +118,7 @@ def warmup() -> float:
         1e-10,
         1e-13,
     )
+    from mapping.certified import warmup as warmup_cdiff  # the default method's kernels
+
+    warmup_cdiff()
     return time.perf_counter() - t0

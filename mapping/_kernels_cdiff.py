@@ -80,10 +80,11 @@ def _swirl(
     want_jac: bool,
     D: np.ndarray,
 ) -> tuple[float, float, float]:
-    """Swirl j: y -> o + R(sign theta(r), w) (y - o), r = |y - o|, theta(r) = theta0
-    exp(-c2s (r^2 - r0^2)); into D its Jacobian R + (w x R e) (x) grad(theta) (det = 1).
+    """Swirl j: y -> o + R(sign theta, w) (y - o) with e = y - o, z = w . e, rho^2 = |e|^2 -
+    z^2 and theta = theta0 exp(-c_rho (rho^2 - r0^2) - c_z z^2); into D its Jacobian
+    R + (w x R e) (x) grad(theta) (det = 1: grad theta is normal to w x e).
 
-    Sw[j] = (o (3), w (3, unit), theta0, c2s, r0^2).
+    Sw[j] = (o (3), w (3, unit), theta0, c_rho, r0^2, c_z).
     """
     e0 = y0 - Sw[j, 0]
     e1 = y1 - Sw[j, 1]
@@ -92,10 +93,13 @@ def _swirl(
     w1 = Sw[j, 4]
     w2 = Sw[j, 5]
     c2s = Sw[j, 7]
-    th = sign * Sw[j, 6] * math.exp(-c2s * (e0 * e0 + e1 * e1 + e2 * e2 - Sw[j, 8]))
+    cz = Sw[j, 9]
+    z = w0 * e0 + w1 * e1 + w2 * e2
+    rho2 = e0 * e0 + e1 * e1 + e2 * e2 - z * z
+    th = sign * Sw[j, 6] * math.exp(-c2s * (rho2 - Sw[j, 8]) - cz * z * z)
     c = math.cos(th)
     sn = math.sin(th)
-    wd = w0 * e0 + w1 * e1 + w2 * e2
+    wd = z
     x0 = w1 * e2 - w2 * e1
     x1 = w2 * e0 - w0 * e2
     x2 = w0 * e1 - w1 * e0
@@ -113,20 +117,22 @@ def _swirl(
         D[2, 0] = -sn * w1 + (1.0 - c) * w2 * w0
         D[2, 1] = sn * w0 + (1.0 - c) * w2 * w1
         D[2, 2] = c + (1.0 - c) * w2 * w2
-        # + (w x R e) (x) grad theta, grad theta = -2 c2s theta e
+        # + (w x R e) (x) grad theta, grad theta = -2 theta (c_rho e + (c_z - c_rho) z w)
         u0 = w1 * r2 - w2 * r1
         u1 = w2 * r0 - w0 * r2
         u2 = w0 * r1 - w1 * r0
-        g = -2.0 * c2s * th
-        D[0, 0] += u0 * g * e0
-        D[0, 1] += u0 * g * e1
-        D[0, 2] += u0 * g * e2
-        D[1, 0] += u1 * g * e0
-        D[1, 1] += u1 * g * e1
-        D[1, 2] += u1 * g * e2
-        D[2, 0] += u2 * g * e0
-        D[2, 1] += u2 * g * e1
-        D[2, 2] += u2 * g * e2
+        g0 = -2.0 * th * (c2s * e0 + (cz - c2s) * z * w0)
+        g1 = -2.0 * th * (c2s * e1 + (cz - c2s) * z * w1)
+        g2 = -2.0 * th * (c2s * e2 + (cz - c2s) * z * w2)
+        D[0, 0] += u0 * g0
+        D[0, 1] += u0 * g1
+        D[0, 2] += u0 * g2
+        D[1, 0] += u1 * g0
+        D[1, 1] += u1 * g1
+        D[1, 2] += u1 * g2
+        D[2, 0] += u2 * g0
+        D[2, 1] += u2 * g1
+        D[2, 2] += u2 * g2
     return Sw[j, 0] + r0, Sw[j, 1] + r1, Sw[j, 2] + r2
 
 
@@ -143,7 +149,7 @@ def eval_points(
     J: np.ndarray,
 ) -> None:
     """Positions Y (N, 3) and, when want_jac, Jacobians J (N, 3, 3) of X (N, 3):
-    affine, then the swirls Sw (n, 9), then the steps."""
+    affine, then the swirls Sw (n, 10), then the steps."""
     S = C.shape[0]
     D = np.zeros((3, 3))
     M = np.zeros((3, 3))
@@ -396,7 +402,7 @@ def invert_points(
             y0, y1, y2 = x0, x1, x2
         if not ok:
             failed += 1
-        # a swirl keeps r = |y - o|, so its inverse is the rotation by -theta(r)
+        # a swirl keeps rho and z, so its inverse is the rotation by -theta
         for j in range(Sw.shape[0] - 1, -1, -1):
             y0, y1, y2 = _swirl(y0, y1, y2, Sw, j, -1.0, False, D)
         z0 = y0 - b[0]
@@ -413,8 +419,11 @@ def sym_eigmax(a00: float, a11: float, a22: float, a01: float, a02: float, a12: 
     """Largest eigenvalue of a symmetric positive semi-definite 3x3 matrix (closed form)."""
     p1 = a01 * a01 + a02 * a02 + a12 * a12
     tr = a00 + a11 + a22
-    if p1 <= 1e-30 * (tr * tr + 1e-300):
-        lam = max(a00, max(a11, a22))
+    # (nearly) diagonal, or so small that p^3 below would underflow: the largest diagonal
+    # entry plus the off-diagonal mass bounds the eigenvalue (Gershgorin)
+    if p1 <= 1e-30 * (tr * tr) or tr < 1e-60:
+        off = math.sqrt(2.0 * p1)
+        return max(a00, max(a11, a22)) + off
     else:
         q = tr / 3.0
         b00 = a00 - q

@@ -53,6 +53,9 @@ _MAX_CERTIFIED_TRIES = 3
 _CROSSING = 0.3
 #: swirl widths tried, in units of the swirl's radius
 _SWIRL_WIDTHS = (0.75, 1.0, 1.5, 2.5)
+#: c_z / c_rho tried: 1 is a ball; larger values confine the swirl to a slab about the plane
+#: of the pair (fewer other keypoints carried along)
+_SWIRL_SLABS = (1.0, 4.0, 16.0)
 _AFFINES = ("similarity", "rigid", "affine", "auto")
 
 
@@ -119,19 +122,25 @@ class Certificate:
 
 
 def swirl_gradient_bound(sw: np.ndarray) -> float:
-    """sup ||J|| of a swirl: 1 + theta0 exp(c2s r0^2) max_x 2 x exp(-x) = ... * 2 / e."""
-    return float(1.0 + abs(sw[6]) * math.exp(sw[7] * sw[8]) * 2.0 / math.e)
+    """sup ||J|| of a swirl: ||J|| <= 1 + rho |grad theta| with theta = theta0 exp(c_rho r0^2)
+    exp(-c_rho rho^2) exp(-c_z z^2), and max x e^-x = 1/e, max x e^(-x^2) = 1 / sqrt(2 e):
+    1 + 2 theta0 exp(c_rho r0^2) (1/e + sqrt(c_z / c_rho) / (2 e))."""
+    th0, c_rho, r02, c_z = abs(sw[6]), sw[7], sw[8], sw[9]
+    return float(
+        1.0
+        + 2.0 * th0 * math.exp(c_rho * r02) * (1.0 / math.e + math.sqrt(c_z / c_rho) / (2 * math.e))
+    )
 
 
 def make_certificate(
     M: np.ndarray, Sw: np.ndarray, L: np.ndarray, seen: np.ndarray, rel_tol: float
 ) -> Certificate:
-    """The certificate of `y -> M y + b`, swirls Sw (n, 9), then steps with Lipschitz bounds
+    """The certificate of `y -> M y + b`, swirls Sw (n, 10), then steps with Lipschitz bounds
     L (S,)."""
     sv = np.linalg.svd(M, compute_uv=False)
     det = float(np.linalg.det(M))
     L = np.asarray(L, dtype=float)
-    sb = [swirl_gradient_bound(sw) for sw in np.asarray(Sw).reshape(-1, 9)]
+    sb = [swirl_gradient_bound(sw) for sw in np.asarray(Sw).reshape(-1, 10)]
     gsw = float(np.prod(sb)) if sb else 1.0
     return Certificate(
         affine_det=det,
@@ -150,20 +159,24 @@ def make_certificate(
 def swirl_numpy(
     Y: np.ndarray, J: np.ndarray | None, sw: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray | None]:
-    """A swirl y -> o + R(theta(|y - o|), w) (y - o) of Y (N, 3) (and J (N, 3, 3) <- DS J)."""
-    o, w, th0, c2s, r02 = sw[:3], sw[3:6], sw[6], sw[7], sw[8]
+    """A swirl y -> o + R(theta, w) (y - o) of Y (N, 3) (and J (N, 3, 3) <- DS J), theta =
+    theta0 exp(-c_rho (rho^2 - r0^2) - c_z z^2) (z along w, rho from the axis)."""
+    o, w, th0, c2s, r02, cz = sw[:3], sw[3:6], sw[6], sw[7], sw[8], sw[9]
     E = Y - o
-    th = th0 * np.exp(-c2s * (np.einsum("nj,nj->n", E, E) - r02))
+    z = E @ w
+    rho2 = np.einsum("nj,nj->n", E, E) - z * z
+    th = th0 * np.exp(-c2s * (rho2 - r02) - cz * z * z)
     c, s = np.cos(th)[:, None], np.sin(th)[:, None]
-    RE = c * E + s * np.cross(w, E) + (1 - c) * (E @ w)[:, None] * w
+    RE = c * E + s * _cross(w, E) + (1 - c) * (E @ w)[:, None] * w
     if J is not None:
         R = (
             c[..., None] * np.eye(3)
             + s[..., None] * quat.skew(w)
             + (1 - c)[..., None] * np.outer(w, w)
         )
-        U = np.cross(w, RE)
-        D = R + U[:, :, None] * ((-2.0 * c2s * th)[:, None] * E)[:, None, :]
+        U = _cross(w, RE)
+        grad = -2.0 * th[:, None] * (c2s * E + (cz - c2s) * z[:, None] * w)
+        D = R + U[:, :, None] * grad[:, None, :]
         J = D @ J
     return o + RE, J
 
@@ -227,8 +240,8 @@ class CertifiedMap(Map):
     ) -> None:
         super().__init__(method=method, src=src, dst=dst, report=report)
         self.Sw = np.ascontiguousarray(
-            np.zeros((0, 9)) if swirls is None else swirls, dtype=float
-        ).reshape(-1, 9)
+            np.zeros((0, 10)) if swirls is None else swirls, dtype=float
+        ).reshape(-1, 10)
         self.M = np.ascontiguousarray(M, dtype=float).reshape(3, 3)
         self.b = np.ascontiguousarray(b, dtype=float).reshape(3)
         self.sigma = np.ascontiguousarray(sigma, dtype=float).reshape(-1)
@@ -425,7 +438,7 @@ class CertifiedMap(Map):
                 W=np.asarray(params["weights"], dtype=float),
                 sigma=np.asarray(params["sigma_m"], dtype=float),
                 orientation=params.get("orientation"),
-                swirls=np.asarray(params.get("swirls", []), dtype=float).reshape(-1, 9),
+                swirls=np.asarray(params.get("swirls", []), dtype=float).reshape(-1, 10),
                 **envelope,
             )
         except (KeyError, TypeError, ValueError, np.linalg.LinAlgError) as exc:
@@ -569,6 +582,8 @@ def _fit_steps(
         if len(out.sigma) == max_iterations or K < 2:
             break
         sigma = width * _nn_scale(Q)
+        if not (sigma > 1e-7 and math.isfinite(sigma)):
+            break  # keypoints met (only possible with the sampled, uncertified bound)
         D2 = ((Q[:, None, :] - Q[None, :, :]) ** 2).sum(-1)
         Kmat = np.exp(-D2 / (2.0 * sigma**2))
         try:
@@ -623,7 +638,8 @@ def _build(
 def _best_swirl(Q: np.ndarray, G: np.ndarray, i: int, j: int) -> np.ndarray | None:
     """The swirl about the midpoint of keypoints i and j that aligns their difference with
     their goals' difference, choosing the remaining freedom (a turn psi about the difference
-    itself) and the width to leave the keypoints as close to their goals as possible."""
+    itself: 12 values), the radial width (`_SWIRL_WIDTHS`) and the slab (`_SWIRL_SLABS`) to
+    leave the keypoints as close to their goals as possible (least squares)."""
     u = Q[i] - Q[j]
     r0 = 0.5 * float(np.linalg.norm(u))
     if r0 <= 0:
@@ -631,31 +647,60 @@ def _best_swirl(Q: np.ndarray, G: np.ndarray, i: int, j: int) -> np.ndarray | No
     q_min = quat.from_rotvec(quat.rotation_between(u, G[i] - G[j]))
     uh = u / (2 * r0)
     o = 0.5 * (Q[i] + Q[j])
-    best = None
-    for psi in np.linspace(0.0, 2 * np.pi, 12, endpoint=False):
-        rv = quat.to_rotvec(quat.mul(q_min, quat.from_rotvec(psi * uh)))
-        th0 = float(np.linalg.norm(rv))
-        if th0 < 1e-6:
-            continue
-        for width in _SWIRL_WIDTHS:
-            sw = np.concatenate([o, rv / th0, [th0, 0.5 / (width * r0) ** 2, r0 * r0]])
-            cost = float(((G - swirl_numpy(Q, None, sw)[0]) ** 2).sum())
-            if best is None or cost < best[0]:
-                best = (cost, sw)
-    return None if best is None else best[1]
+    # every (psi, width) candidate at once: rotation vectors (12, 3) x widths (4,)
+    psi = np.linspace(0.0, 2 * np.pi, 12, endpoint=False)
+    rv = quat.to_rotvec(
+        quat.mul(np.broadcast_to(q_min, (12, 4)), quat.from_rotvec(psi[:, None] * uh))
+    )
+    th0 = np.linalg.norm(rv, axis=1)
+    ok = th0 > 1e-6
+    if not ok.any():
+        return None
+    rv, th0 = rv[ok], th0[ok]
+    w = rv / th0[:, None]  # (P, 3)
+    c2s = 0.5 / (np.asarray(_SWIRL_WIDTHS) * r0) ** 2  # (Wd,)
+    cz = c2s[:, None] * np.asarray(_SWIRL_SLABS)[None, :]  # (Wd, Z)
+    E = Q - o  # (K, 3)
+    r2 = (E**2).sum(1)
+    z = E @ w.T  # (K, P)
+    z = z.T[:, None, None, :]  # (P, 1, 1, K)
+    rho2 = r2 - z**2
+    th = th0[:, None, None, None] * np.exp(
+        -c2s[None, :, None, None] * (rho2 - r0 * r0) - cz[None, :, :, None] * z**2
+    )  # (P, Wd, Z, K)
+    c, sn = np.cos(th)[..., None], np.sin(th)[..., None]
+    wx = _cross(w[:, None, :], E[None, :, :])[:, None, None]  # (P, 1, 1, K, 3)
+    wv = w[:, None, None, None, :]
+    RE = c * E + sn * wx + (1 - c) * z[..., None] * wv
+    cost = ((G - o - RE) ** 2).sum((-1, -2))  # (P, Wd, Z)
+    a, b, k = np.unravel_index(np.argmin(cost), cost.shape)
+    return np.concatenate([o, w[a], [th0[a], c2s[b], r0 * r0, cz[b, k]]])
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis (broadcasting), without np.cross's per-call overhead."""
+    return np.stack(
+        [
+            a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+            a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+            a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0],
+        ],
+        axis=-1,
+    )
 
 
 def _uncrossing_swirls(Q: np.ndarray, G: np.ndarray, max_swirls: int = 3) -> np.ndarray:
-    """Swirls (n, 9) that keep keypoints from (nearly) colliding on their way to the goals.
+    """Swirls (n, 10) that keep keypoints from (nearly) colliding on their way to the goals.
 
     The steps move every keypoint along the straight line to its goal; when two lines nearly
     meet at the same time (two keypoints swapped, or turned about each other), the map must
     squeeze them past each other: steep. Before the steps, a swirl about the midpoint of the
-    worst such pair turns the sphere through both keypoints (radius r0) by the rotation that
-    aligns their difference with their goals' difference; inner spheres turn more, outer
-    ones less (theta(r) = theta0 exp(-(r^2 - r0^2) / (2 (width r0)^2))), every sphere rigidly,
-    so det J = 1 and the inverse is the opposite swirl (see `_best_swirl` for its axis and
-    width). Up to max_swirls pairs, worst first.
+    worst such pair turns the circle through both keypoints (radius r0 about an axis w
+    through the midpoint) by the rotation that aligns their difference with their goals'
+    difference; every circle about the axis turns rigidly, by theta0 exp(-c_rho (rho^2 -
+    r0^2) - c_z z^2) (rho from the axis, z along it), so det J = 1 and the inverse is the
+    opposite swirl (see `_best_swirl` for the axis, c_rho and c_z). Up to max_swirls pairs,
+    worst first.
     """
     out = []
     for _ in range(max_swirls):
@@ -676,7 +721,7 @@ def _uncrossing_swirls(Q: np.ndarray, G: np.ndarray, max_swirls: int = 3) -> np.
             break
         Q = swirl_numpy(Q, None, sw)[0]
         out.append(sw)
-    return np.array(out).reshape(-1, 9)
+    return np.array(out).reshape(-1, 10)
 
 
 def _estimate_points(P: np.ndarray) -> np.ndarray:
@@ -825,7 +870,7 @@ def fit_cdiff(
     for name, (M0, b0) in affines:
         Sw = _uncrossing_swirls(P @ M0.T + b0, G) if P.shape[0] >= 3 else None
         for w in widths:
-            cands.append((name, (M0, b0, np.zeros((0, 9))), w))
+            cands.append((name, (M0, b0, np.zeros((0, 10))), w))
             if Sw is not None and Sw.shape[0]:
                 cands.append((name + "+swirl", (M0, b0, Sw), w))
 
@@ -935,7 +980,7 @@ def _limited(P, G, limit, Mb, w, attempt):
     image of the keypoints to their goals (the affine part is scaled down if it alone is too
     steep; no swirl: the compromise stays close to the affine fit)."""
     M, b = Mb[0], Mb[1]
-    none = np.zeros((0, 9))
+    none = np.zeros((0, 10))
     smax = float(np.linalg.svd(M, compute_uv=False)[0])
     if smax > limit:
         c = P.mean(0)

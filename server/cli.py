@@ -26,6 +26,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "replicate": ("server.bench.replicate", "Experiment 1 replayed in the twin, per method"),
     "zenoh": ("server.bench.zenoh", "command-to-state round trip over Zenoh"),
     "capture": ("server.bench.capture", "AprilTag detection time and keypoint accuracy"),
+    "ui": ("server.bench.ui", "control loop rate with browsers on the operator UI"),
 }
 
 

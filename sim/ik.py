@@ -12,8 +12,8 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
-import mink
 import mujoco
 import numpy as np
 
@@ -21,6 +21,9 @@ from sim.config import CellConfig
 from sim.errors import SimError
 from sim.poses import quat_exp_wxyz, quat_mul_wxyz
 from sim.scene import build_spec
+
+if TYPE_CHECKING:
+    import mink
 
 
 def build_ik_model(cell: CellConfig) -> mujoco.MjModel:
@@ -76,6 +79,10 @@ class IkSolver:
         self.kp = float(kp)
         self.dt_s = float(dt_s)
         self.solver = solver
+        # mink (and qpsolvers) take ~1 s to import: only when a loop is built.
+        import mink
+
+        self._mink: Any = mink
         self.configuration = mink.Configuration(self.model)
         self._qadr: dict[str, np.ndarray] = {}
         self._dadr: dict[str, np.ndarray] = {}
@@ -141,6 +148,7 @@ class IkSolver:
         held still. feedforward: robot -> ((3,) linear [m/s], (3,) angular [rad/s]) velocity
         added to the P law, world frame.
         """
+        mink = self._mink
         tasks: list[mink.Task] = []
         for robot, (p, wxyz) in targets.items():
             if feedforward is not None and robot in feedforward:

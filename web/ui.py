@@ -712,6 +712,11 @@ class OperatorUI:
         panel = self._panels.get(client_id)
         return None if panel is None else panel.gizmo
 
+    def lattice_shown(self, client_id: int, follower: str) -> bool:
+        """Whether tab `client_id` currently draws the follower's warped lattice."""
+        panel = self._panels.get(client_id)
+        return panel is not None and follower in panel.lattices
+
     def fitting(self) -> dict[str, str]:
         """follower -> label of the method being fitted, for fits in progress."""
         return dict(self._fitting)

@@ -283,6 +283,7 @@ def run(args: argparse.Namespace) -> int:
         fit_ms: dict[str, float | None] = {}
         fit_notes: dict[str, str] = {}
         by_method: dict[str, list[int]] = {}
+        inner: dict[str, list[float]] = {}  # the fit's own fit_s, without quality and HTTP
         for method in methods:
             times = []
             for _ in range(max(1, args.fit_repeats) + 1):
@@ -293,6 +294,7 @@ def run(args: argparse.Namespace) -> int:
                 maps_made.append(body["id"])
                 by_method.setdefault(method, []).append(body["id"])
                 times.append(dt)
+                inner.setdefault(method, []).append(float(body["report"].get("fit_s") or 0.0))
             # Drop the first (warm-up: numba compilation, caches) when there are repeats.
             kept = times[1:] if len(times) > 1 else times
             fit_ms[method] = (
@@ -319,6 +321,7 @@ def run(args: argparse.Namespace) -> int:
             status, _ = api.request("POST", path, {"poses": [{"position": p} for p in batch_pts]})
             batch_times.append(time.perf_counter() - t0)
         batch_per_s = args.batch / statistics.median(batch_times[1:])
+        _, ready = api.request("GET", "/readyz")
         # Latency while TA-DIFF fits run.
         during, fits, created = _during_fit(server.url, server.token, names, eval_map, args.seed)
         maps_made.extend(created)
@@ -347,6 +350,8 @@ def run(args: argparse.Namespace) -> int:
             "during_fit_p50_ms": _pct(during, 50),
             "tadiff_fits_during_ms": [dt * 1e3 for dt, _ in fits],
             "fit_failures": fit_notes,
+            "fit_only_ms": {m: statistics.median(v[1:] or v) * 1e3 for m, v in inner.items()},
+            "loop_running": (ready or {}).get("loop"),
             "server": "own (replica serve --no-ui)" if own else server.url,
         },
         "targets": {k: f"{op} {v:g}" for k, (op, v) in TARGETS.items()},

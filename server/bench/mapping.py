@@ -2,9 +2,10 @@
 
 For each protocol (`server.bench.mapping_protocols.PROTOCOLS`) and each method of
 `mapping.METHODS`, every environment is fitted with the method's defaults; a `MappingError`
-counts as a failed environment (never a crash). Per method it reports: success rate (eq.
+counts as a failed environment (never a crash; any other exception too, listed apart as an
+internal error so that bugs stay visible). Per method it reports: success rate (eq.
 F_position < 5 mm, failed fits count as failures), error mean / max [mm] (mean and max over the
-successful fits of eq. F_position, the paper's "Positional Error"; `keypoint_error_max_mm` is
+fitted environments of eq. F_position, the paper's "Positional Error"; `keypoint_error_max_mm` is
 the worst single keypoint), RBF iterations, max gradient (median, max over environments), the
 gradient ratio to the keypoints' Lipschitz lower bound, min det and the share of environments
 that fold (det not of one sign on the grid) or reverse orientation, fit time (median, p95 [ms]),
@@ -119,6 +120,7 @@ def run_method(name: str, envs: list[Any], *, timing: bool = True) -> dict[str, 
     method, options = VARIANTS.get(name, (name, {}))
     rows: list[dict[str, Any]] = []
     failures: list[str] = []
+    internal: list[str] = []
     for i_env, env in enumerate(envs):
         try:
             with warnings.catch_warnings():
@@ -136,6 +138,9 @@ def run_method(name: str, envs: list[Any], *, timing: bool = True) -> dict[str, 
                 q = mapping.quality(m, env.lo, env.hi, spacing=env.spacing_m)
         except mapping.MappingError as exc:
             failures.append(f"{env.name}: {exc}")
+            continue
+        except Exception as exc:  # a bug in a method must not end the benchmark: count it
+            internal.append(f"{env.name}: {type(exc).__name__}: {exc}")
             continue
         r = m.report
         row = {
@@ -162,7 +167,8 @@ def run_method(name: str, envs: list[Any], *, timing: bool = True) -> dict[str, 
     fit_ms = col("fit_ms")
     return {
         "n_envs": n,
-        "n_failed": len(failures),
+        "n_failed": len(failures) + len(internal),
+        "n_internal_errors": len(internal),
         "success_rate": (len(ok) / n) if n else None,
         "error_mean_mm": float(np.mean(col("error_mm"))) if rows else None,
         "error_max_mm": _max(col("error_mm")),
@@ -181,6 +187,7 @@ def run_method(name: str, envs: list[Any], *, timing: bool = True) -> dict[str, 
         "eval_us_median": _median(col("eval_us")),
         "batch_points_per_s": _median(col("batch_points_per_s")),
         "failures": failures[:5],
+        "internal_errors": internal[:5],
         "per_env": rows,
     }
 

@@ -66,7 +66,7 @@ def _rigid(rng: np.random.Generator, src: np.ndarray) -> np.ndarray:
 
 
 def kperturbed(seed: int = 0, n: int = 20, ks: tuple[int, ...] = (8, 16, 32)) -> list[Environment]:
-    """n environments for each K in ks (rigid motion + 2-5 cm per-keypoint perturbations)."""
+    """K = 8, 16, 32 keypoints, a rigid motion plus 2-5 cm per keypoint (n per K)."""
     rng = np.random.default_rng(seed)
     out = []
     for K in ks:
@@ -81,7 +81,7 @@ def kperturbed(seed: int = 0, n: int = 20, ks: tuple[int, ...] = (8, 16, 32)) ->
 def kswap(
     seed: int = 0, n: int = 10, ks: tuple[int, ...] = tuple(range(6, 13))
 ) -> list[Environment]:
-    """n environments for each K in ks (rigid motion + 1 cm noise, two keypoints swapped)."""
+    """K = 6..12 keypoints, a rigid motion plus 1 cm noise, two keypoints swapped (n per K)."""
     rng = np.random.default_rng(seed)
     out = []
     for K in ks:
@@ -94,5 +94,8 @@ def kswap(
     return out
 
 
-#: protocol name -> function(seed) -> environments
+#: protocol name -> function(seed) -> environments (`server.bench.mapping_protocols` wraps
+#: each in its `Protocol`, with the docstring's first line as the description)
 PROTOCOLS = {"kperturbed": kperturbed, "kswap": kswap}
+#: no published numbers for these protocols
+PAPER: dict[str, dict[str, dict[str, float]]] = {}

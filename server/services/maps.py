@@ -54,11 +54,24 @@ def methods() -> tuple[str, ...]:
 
 
 def min_keypoints(method: str) -> int:
+    """Fewest keypoints `method` fits from: `mapping.min_keypoints` if published, else the
+    method module's `MIN_KEYPOINTS` (mapping's own convention), else a fallback table."""
+    import importlib
+
     import mapping
 
-    table = getattr(mapping, "MIN_KEYPOINTS", None)
-    if isinstance(table, Mapping) and method in table:
-        return int(table[method])
+    public = getattr(mapping, "min_keypoints", None)
+    if callable(public):
+        return int(public(method))
+    fitters = getattr(getattr(mapping, "api", None), "_FITTERS", {})
+    target = fitters.get(method)
+    if isinstance(target, str):
+        try:
+            module = importlib.import_module(target.split(":")[0])
+        except ImportError:
+            module = None
+        if module is not None and hasattr(module, "MIN_KEYPOINTS"):
+            return int(module.MIN_KEYPOINTS)
     return _FALLBACK_MIN_KEYPOINTS.get(method, 1)
 
 

@@ -252,3 +252,21 @@ async def test_orientations_are_fitted_when_every_shared_keypoint_has_one(client
         )
     ).json()
     assert abs(abs(np.dot(out["wxyz"], q)) - 1) < 0.05
+
+
+async def test_sharing_fewer_names_than_the_method_needs_is_409(client):
+    a = {"red": [0.5, 0.2, 1.2], "blue": [0.7, 0.2, 1.2], "x": [0.7, 0.4, 1.2]}
+    b = {"red": [0.5, 0.2, 1.1], "blue": [0.7, 0.2, 1.1], "y": [0.7, 0.4, 1.1]}
+    await client.post(WS, json=workspace("a", "left_arm", a))
+    await client.post(WS, json=workspace("b", "right_arm", b))
+    r = await client.post(MAPS, json={"primary": "a", "follower": "b", "method": "tadiff"})
+    assert r.status_code == 409
+    err = r.json()["error"]
+    assert err["code"] == "too_few_shared_keypoints" and "share 2" in err["message"]
+    # The same two shared names are enough for a method that needs fewer.
+    r = await client.post(MAPS, json={"primary": "a", "follower": "b", "method": "rdiff"})
+    assert r.status_code == 201 and r.json()["keypoints"] == ["blue", "red"]
+    # A workspace with fewer keypoints than the method needs at all: 422.
+    await client.post(WS, json=workspace("c", "right_arm", {"red": [0.5, 0.2, 1.0]}))
+    r = await client.post(MAPS, json={"primary": "a", "follower": "c", "method": "tadiff"})
+    assert r.status_code == 422 and r.json()["error"]["code"] == "too_few_keypoints"

@@ -35,9 +35,15 @@ def _open_store():
     shutil.rmtree(_DATA, ignore_errors=True)
 
 
-# Schema-valid but meaningless input (a zero quaternion, a target outside the box, two
-# workspaces sharing no keypoint) is rightly refused with 4xx; JSON Schema cannot say so.
-EXCLUDED = [schemathesis.checks.positive_data_acceptance]
+# Excluded, with reasons: schema-valid but meaningless input (a zero quaternion, a target
+# outside the box, two workspaces sharing no keypoint) is rightly refused with 4xx, which JSON
+# Schema cannot express (positive_data_acceptance); unknown query parameters are ignored, as
+# FastAPI does, and the fixed Authorization header defeats the "missing header" negative
+# cases (negative_data_rejection). Bad bodies are covered by the explicit 422 tests.
+EXCLUDED = [
+    schemathesis.checks.positive_data_acceptance,
+    schemathesis.checks.negative_data_rejection,
+]
 FUZZ = settings(
     max_examples=4,
     deadline=None,

@@ -54,14 +54,14 @@ def test_stream_sends_state_at_30_hz_or_more(live_server):
             first = json.loads(await ws.recv())
             t0 = time.monotonic()
             n = 0
-            while time.monotonic() - t0 < 1.0:
+            while time.monotonic() - t0 < 2.0:
                 json.loads(await asyncio.wait_for(ws.recv(), 5))
                 n += 1
             return first, n / (time.monotonic() - t0)
 
     try:
         first, rate_hz = asyncio.run(run())
-    except websockets.exceptions.InvalidStatus as exc:
+    except (websockets.exceptions.WebSocketException, TimeoutError) as exc:
         raise AssertionError(f"{exc}: {''.join(live_server.output[-30:])}") from exc
     assert first["type"] == "state"
     for key in ("engaged", "estop", "fault", "loop", "robots"):

@@ -185,9 +185,29 @@ def test_a_second_tab_cannot_move_the_target_without_taking_control(clear, tabs)
     wait_for(lambda: stack.ui.control.may_command(second.client_id), 10, "control to move")
     first.get_by_text("Watching").first.wait_for(state="visible")
     wait_for(lambda: not gizmo2.disable_axes, 10, "the gizmo to unlock")
-    second.wait_for_timeout(500)  # the unlock reaches the browser
-    drag_along_axis(second, _client(stack, second), gizmo2, axis=0, distance_m=0.08)
-    wait_for(
-        lambda: np.linalg.norm(stack.operator_target() - before) > 0.02, 10, "the target to move"
-    )
+    # The unlock reaches the browser a moment later; a drag before that orbits the view.
+    for _attempt in range(3):
+        second.wait_for_timeout(1000)
+        drag_along_axis(second, _client(stack, second), gizmo2, axis=0, distance_m=0.08)
+        second.wait_for_timeout(500)
+        if np.linalg.norm(stack.operator_target() - before) > 0.02:
+            break
+    assert np.linalg.norm(stack.operator_target() - before) > 0.02, "the holder's drag failed"
     screenshot(second, "06_after_take_control")
+
+
+def test_the_lattice_toggle_draws_the_warped_grid_for_a_watching_tab(clear, tabs):
+    stack, page = clear, tabs[1]
+    assert not stack.ui.control.may_command(page.client_id)  # a view toggle needs no control
+    box = page.get_by_role("checkbox", name="Warped lattice")
+    box.check()
+    wait_for(lambda: stack.ui.lattice_shown(page.client_id, "right_arm"), 20, "the lattice")
+    lattice = stack.ui.lattice("right_arm")
+    mapped = stack.follower_map().position(np.array([0.2, -0.2, 0.85]))
+    # The lattice's first corner is the image of the box's corner, in the follower frame.
+    assert np.min(np.linalg.norm(lattice.segments.reshape(-1, 3) - mapped, axis=1)) < 1e-9
+    assert lattice.max_gradient > 1.0
+    page.wait_for_timeout(1500)
+    screenshot(page, "07_lattice")
+    box.uncheck()
+    wait_for(lambda: not stack.ui.lattice_shown(page.client_id, "right_arm"), 10, "no lattice")
