@@ -9,7 +9,9 @@ Each iteration j:
      also the orbital rotation about the centre (`c3`, `v3`, rho3 inside its own bound) and the
      better of the two is kept (Algorithm 1, lines 11-15).
      If no candidate lowers F_position (possible: the bounded RBF drags the other keypoints),
-     `backtrack` halves v1 (which doubles the admissible rho) until a step lowers it.
+     `backtrack` halves v1 (which doubles the admissible rho) until a step lowers it; without
+     `backtrack` the F-minimising admissible step is applied anyway (Algorithm 1 read
+     literally), so the error may grow.
 The loop ends when both errors are within tolerance or after `max_iterations` steps.
 """
 
@@ -249,9 +251,7 @@ def _position_step(P, G, F, err, mu, rotation, center, backtrack):
         if rot is not None and rot[0] < best[0]:
             best = rot
     bt = 0
-    if best[0] >= F:
-        if not backtrack:
-            return None
+    if best[0] >= F and backtrack:
         best = None
         scale = 1.0
         for _ in range(_BACKTRACK):

@@ -46,7 +46,8 @@ def fit_diff(
     `max_iterations` the most RBF compositions (J_max); `mu` in (0, 1) the safety factor of
     the bound `rho < mu e^(1/2) / (sqrt(2) |v|)` (each step has det J >= 1 - mu); `tol_rad`
     [rad] orientation stopping tolerance on the mean rotation angle error; `backtrack` halve v
-    when no admissible step lowers the error (False: stop there).
+    when no admissible step lowers the error (False: apply the F-minimising admissible step
+    anyway, as Algorithm 1 reads, so the error may grow).
     """
     t0 = time.perf_counter()
     tol_m, max_iterations, mu, tol_rad, backtrack = check_common_options(
