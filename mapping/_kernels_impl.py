@@ -147,69 +147,6 @@ def _step_point(x, j, kind, centre, rho, vec, origin, axis, angle):
 
 
 @njit(cache=True)
-def _step_jac(x, J, j, kind, centre, rho, vec, origin, axis, angle, R, tmp):
-    """Position step j applied in place to x and its Jacobian left-multiplied into J."""
-    d0 = x[0] - centre[j, 0]
-    d1 = x[1] - centre[j, 1]
-    d2 = x[2] - centre[j, 2]
-    r = rho[j]
-    k = math.exp(-r * r * (d0 * d0 + d1 * d1 + d2 * d2))
-    g = -2.0 * r * r * k
-    g0 = g * d0
-    g1 = g * d1
-    g2 = g * d2
-    # gJ = grad_k^T J (row vector)
-    gJ0 = g0 * J[0, 0] + g1 * J[1, 0] + g2 * J[2, 0]
-    gJ1 = g0 * J[0, 1] + g1 * J[1, 1] + g2 * J[2, 1]
-    gJ2 = g0 * J[0, 2] + g1 * J[1, 2] + g2 * J[2, 2]
-    if kind[j] == 0:
-        for i in range(3):
-            vi = vec[j, i]
-            J[i, 0] += vi * gJ0
-            J[i, 1] += vi * gJ1
-            J[i, 2] += vi * gJ2
-            x[i] += k * vi
-        return
-    w0 = axis[j, 0]
-    w1 = axis[j, 1]
-    w2 = axis[j, 2]
-    th = angle[j]
-    a = k * th
-    c = math.cos(a)
-    s = math.sin(a)
-    C = 1.0 - c
-    R[0, 0] = c + w0 * w0 * C
-    R[0, 1] = -w2 * s + w0 * w1 * C
-    R[0, 2] = w1 * s + w0 * w2 * C
-    R[1, 0] = w2 * s + w1 * w0 * C
-    R[1, 1] = c + w1 * w1 * C
-    R[1, 2] = -w0 * s + w1 * w2 * C
-    R[2, 0] = -w1 * s + w2 * w0 * C
-    R[2, 1] = w0 * s + w2 * w1 * C
-    R[2, 2] = c + w2 * w2 * C
-    u0 = x[0] - origin[j, 0]
-    u1 = x[1] - origin[j, 1]
-    u2 = x[2] - origin[j, 2]
-    ru0 = R[0, 0] * u0 + R[0, 1] * u1 + R[0, 2] * u2
-    ru1 = R[1, 0] * u0 + R[1, 1] * u1 + R[1, 2] * u2
-    ru2 = R[2, 0] * u0 + R[2, 1] * u1 + R[2, 2] * u2
-    # theta * (w x R u)
-    e0 = th * (w1 * ru2 - w2 * ru1)
-    e1 = th * (w2 * ru0 - w0 * ru2)
-    e2 = th * (w0 * ru1 - w1 * ru0)
-    for i in range(3):
-        for m in range(3):
-            tmp[i, m] = R[i, 0] * J[0, m] + R[i, 1] * J[1, m] + R[i, 2] * J[2, m]
-    for m in range(3):
-        J[0, m] = tmp[0, m] + e0 * (gJ0 if m == 0 else (gJ1 if m == 1 else gJ2))
-        J[1, m] = tmp[1, m] + e1 * (gJ0 if m == 0 else (gJ1 if m == 1 else gJ2))
-        J[2, m] = tmp[2, m] + e2 * (gJ0 if m == 0 else (gJ1 if m == 1 else gJ2))
-    x[0] = origin[j, 0] + ru0
-    x[1] = origin[j, 1] + ru1
-    x[2] = origin[j, 2] + ru2
-
-
-@njit(cache=True)
 def _ostep(x, q, j, o_centre, o_rho, o_axis, o_angle):
     """Orientation step j applied in place to q (4,) at position x."""
     d0 = x[0] - o_centre[j, 0]
@@ -246,18 +183,79 @@ def _position_into(p, x, kind, centre, rho, vec, origin, axis, angle, pre):
 
 
 @njit(cache=True)
+def _start_batch(P, pre):
+    """Positions entering the first step: the prefix of every point (or a copy)."""
+    n = P.shape[0]
+    out = np.empty((n, 3))
+    if pre.shape[0] > 0:
+        x = np.empty(3)
+        for i in range(n):
+            _prefix_point(P[i], pre, x)
+            out[i, 0] = x[0]
+            out[i, 1] = x[1]
+            out[i, 2] = x[2]
+    else:
+        for i in range(n):
+            out[i, 0] = P[i, 0]
+            out[i, 1] = P[i, 1]
+            out[i, 2] = P[i, 2]
+    return out
+
+
+@njit(cache=True)
+def _steps_batch(X, j0, j1, kind, centre, rho, vec, origin, axis, angle):
+    """Position steps j0..j1-1 applied in place to all points X (N, 3), step by step (the
+    loop over points innermost, with the step's parameters hoisted: ~10x faster than a loop
+    over points calling a per-point kernel)."""
+    n = X.shape[0]
+    for j in range(j0, j1):
+        c0 = centre[j, 0]
+        c1 = centre[j, 1]
+        c2 = centre[j, 2]
+        r2 = rho[j] * rho[j]
+        if kind[j] == 0:
+            v0 = vec[j, 0]
+            v1 = vec[j, 1]
+            v2 = vec[j, 2]
+            for i in range(n):
+                d0 = X[i, 0] - c0
+                d1 = X[i, 1] - c1
+                d2 = X[i, 2] - c2
+                k = math.exp(-r2 * (d0 * d0 + d1 * d1 + d2 * d2))
+                X[i, 0] += k * v0
+                X[i, 1] += k * v1
+                X[i, 2] += k * v2
+        else:
+            w0 = axis[j, 0]
+            w1 = axis[j, 1]
+            w2 = axis[j, 2]
+            o0 = origin[j, 0]
+            o1 = origin[j, 1]
+            o2 = origin[j, 2]
+            th = angle[j]
+            for i in range(n):
+                d0 = X[i, 0] - c0
+                d1 = X[i, 1] - c1
+                d2 = X[i, 2] - c2
+                a = math.exp(-r2 * (d0 * d0 + d1 * d1 + d2 * d2)) * th
+                c = math.cos(a)
+                sn = math.sin(a)
+                u0 = X[i, 0] - o0
+                u1 = X[i, 1] - o1
+                u2 = X[i, 2] - o2
+                wu = w0 * u0 + w1 * u1 + w2 * u2
+                X[i, 0] = o0 + u0 * c + (w1 * u2 - w2 * u1) * sn + w0 * wu * (1.0 - c)
+                X[i, 1] = o1 + u1 * c + (w2 * u0 - w0 * u2) * sn + w1 * wu * (1.0 - c)
+                X[i, 2] = o2 + u2 * c + (w0 * u1 - w1 * u0) * sn + w2 * wu * (1.0 - c)
+
+
+@njit(cache=True)
 def position_batch(
     P, kind, centre, rho, vec, origin, axis, angle, o_centre, o_rho, o_axis, o_angle, pre
 ):
-    n = P.shape[0]
-    out = np.empty((n, 3))
-    x = np.empty(3)
-    for i in range(n):
-        _position_into(P[i], x, kind, centre, rho, vec, origin, axis, angle, pre)
-        out[i, 0] = x[0]
-        out[i, 1] = x[1]
-        out[i, 2] = x[2]
-    return out
+    X = _start_batch(P, pre)
+    _steps_batch(X, 0, kind.shape[0], kind, centre, rho, vec, origin, axis, angle)
+    return X
 
 
 @njit(cache=True)
@@ -273,27 +271,112 @@ def position_one(
 def jacobian_batch(
     P, kind, centre, rho, vec, origin, axis, angle, o_centre, o_rho, o_axis, o_angle, pre
 ):
+    """Jacobians (N, 3, 3) by the chain rule, step by step (points innermost)."""
     n = P.shape[0]
-    out = np.empty((n, 3, 3))
-    x = np.empty(3)
-    J = np.empty((3, 3))
-    R = np.empty((3, 3))
-    tmp = np.empty((3, 3))
-    for i in range(n):
-        if pre.shape[0] > 0:
-            _prefix_jac(P[i], pre, J)
-            _prefix_point(P[i], pre, x)
-        else:
+    X = _start_batch(P, pre)
+    J = np.empty((n, 3, 3))
+    if pre.shape[0] > 0:
+        Jp = np.empty((3, 3))
+        for i in range(n):
+            _prefix_jac(P[i], pre, Jp)
             for a in range(3):
-                x[a] = P[i, a]
                 for b in range(3):
-                    J[a, b] = 1.0 if a == b else 0.0
-        for j in range(kind.shape[0]):
-            _step_jac(x, J, j, kind, centre, rho, vec, origin, axis, angle, R, tmp)
-        for a in range(3):
-            for b in range(3):
-                out[i, a, b] = J[a, b]
-    return out
+                    J[i, a, b] = Jp[a, b]
+    else:
+        for i in range(n):
+            for a in range(3):
+                for b in range(3):
+                    J[i, a, b] = 1.0 if a == b else 0.0
+    for j in range(kind.shape[0]):
+        c0 = centre[j, 0]
+        c1 = centre[j, 1]
+        c2 = centre[j, 2]
+        r2 = rho[j] * rho[j]
+        if kind[j] == 0:
+            v0 = vec[j, 0]
+            v1 = vec[j, 1]
+            v2 = vec[j, 2]
+            for i in range(n):
+                d0 = X[i, 0] - c0
+                d1 = X[i, 1] - c1
+                d2 = X[i, 2] - c2
+                k = math.exp(-r2 * (d0 * d0 + d1 * d1 + d2 * d2))
+                g = -2.0 * r2 * k
+                # (grad k)^T J, a row vector
+                gJ0 = g * (d0 * J[i, 0, 0] + d1 * J[i, 1, 0] + d2 * J[i, 2, 0])
+                gJ1 = g * (d0 * J[i, 0, 1] + d1 * J[i, 1, 1] + d2 * J[i, 2, 1])
+                gJ2 = g * (d0 * J[i, 0, 2] + d1 * J[i, 1, 2] + d2 * J[i, 2, 2])
+                J[i, 0, 0] += v0 * gJ0
+                J[i, 0, 1] += v0 * gJ1
+                J[i, 0, 2] += v0 * gJ2
+                J[i, 1, 0] += v1 * gJ0
+                J[i, 1, 1] += v1 * gJ1
+                J[i, 1, 2] += v1 * gJ2
+                J[i, 2, 0] += v2 * gJ0
+                J[i, 2, 1] += v2 * gJ1
+                J[i, 2, 2] += v2 * gJ2
+                X[i, 0] += k * v0
+                X[i, 1] += k * v1
+                X[i, 2] += k * v2
+        else:
+            w0 = axis[j, 0]
+            w1 = axis[j, 1]
+            w2 = axis[j, 2]
+            o0 = origin[j, 0]
+            o1 = origin[j, 1]
+            o2 = origin[j, 2]
+            th = angle[j]
+            R = np.empty((3, 3))
+            T = np.empty((3, 3))
+            for i in range(n):
+                d0 = X[i, 0] - c0
+                d1 = X[i, 1] - c1
+                d2 = X[i, 2] - c2
+                k = math.exp(-r2 * (d0 * d0 + d1 * d1 + d2 * d2))
+                g = -2.0 * r2 * k
+                gJ0 = g * (d0 * J[i, 0, 0] + d1 * J[i, 1, 0] + d2 * J[i, 2, 0])
+                gJ1 = g * (d0 * J[i, 0, 1] + d1 * J[i, 1, 1] + d2 * J[i, 2, 1])
+                gJ2 = g * (d0 * J[i, 0, 2] + d1 * J[i, 1, 2] + d2 * J[i, 2, 2])
+                a = k * th
+                c = math.cos(a)
+                sn = math.sin(a)
+                C = 1.0 - c
+                R[0, 0] = c + w0 * w0 * C
+                R[0, 1] = -w2 * sn + w0 * w1 * C
+                R[0, 2] = w1 * sn + w0 * w2 * C
+                R[1, 0] = w2 * sn + w1 * w0 * C
+                R[1, 1] = c + w1 * w1 * C
+                R[1, 2] = -w0 * sn + w1 * w2 * C
+                R[2, 0] = -w1 * sn + w2 * w0 * C
+                R[2, 1] = w0 * sn + w2 * w1 * C
+                R[2, 2] = c + w2 * w2 * C
+                u0 = X[i, 0] - o0
+                u1 = X[i, 1] - o1
+                u2 = X[i, 2] - o2
+                ru0 = R[0, 0] * u0 + R[0, 1] * u1 + R[0, 2] * u2
+                ru1 = R[1, 0] * u0 + R[1, 1] * u1 + R[1, 2] * u2
+                ru2 = R[2, 0] * u0 + R[2, 1] * u1 + R[2, 2] * u2
+                e0 = th * (w1 * ru2 - w2 * ru1)
+                e1 = th * (w2 * ru0 - w0 * ru2)
+                e2 = th * (w0 * ru1 - w1 * ru0)
+                for a_ in range(3):
+                    for m in range(3):
+                        T[a_, m] = (
+                            R[a_, 0] * J[i, 0, m] + R[a_, 1] * J[i, 1, m] + R[a_, 2] * J[i, 2, m]
+                        )
+                J[i, 0, 0] = T[0, 0] + e0 * gJ0
+                J[i, 0, 1] = T[0, 1] + e0 * gJ1
+                J[i, 0, 2] = T[0, 2] + e0 * gJ2
+                J[i, 1, 0] = T[1, 0] + e1 * gJ0
+                J[i, 1, 1] = T[1, 1] + e1 * gJ1
+                J[i, 1, 2] = T[1, 2] + e1 * gJ2
+                J[i, 2, 0] = T[2, 0] + e2 * gJ0
+                J[i, 2, 1] = T[2, 1] + e2 * gJ1
+                J[i, 2, 2] = T[2, 2] + e2 * gJ2
+                X[i, 0] = o0 + ru0
+                X[i, 1] = o1 + ru1
+                X[i, 2] = o2 + ru2
+    return J
 
 
 @njit(cache=True)
@@ -321,31 +404,40 @@ def _pose_into(
 def orientation_batch(
     P, Q, kind, centre, rho, vec, origin, axis, angle, o_centre, o_rho, o_axis, o_angle, pre
 ):
+    X = _start_batch(P, pre)
     n = P.shape[0]
-    out = np.empty((n, 4))
-    x = np.empty(3)
-    qo = np.empty(4)
-    for i in range(n):
-        _pose_into(
-            P[i],
-            Q[i],
-            x,
-            qo,
-            kind,
-            centre,
-            rho,
-            vec,
-            origin,
-            axis,
-            angle,
-            o_centre,
-            o_rho,
-            o_axis,
-            o_angle,
-            pre,
-        )
-        for a in range(4):
-            out[i, a] = qo[a]
+    out = Q.copy()
+    nj = kind.shape[0]
+    no = o_rho.shape[0]
+    for j in range(no):
+        c0 = o_centre[j, 0]
+        c1 = o_centre[j, 1]
+        c2 = o_centre[j, 2]
+        r2 = o_rho[j] * o_rho[j]
+        hth = 0.5 * o_angle[j]
+        w0 = o_axis[j, 0]
+        w1 = o_axis[j, 1]
+        w2 = o_axis[j, 2]
+        for i in range(n):
+            d0 = X[i, 0] - c0
+            d1 = X[i, 1] - c1
+            d2 = X[i, 2] - c2
+            h = math.exp(-r2 * (d0 * d0 + d1 * d1 + d2 * d2)) * hth
+            aw = math.cos(h)
+            sh = math.sin(h)
+            ax = sh * w0
+            ay = sh * w1
+            az = sh * w2
+            bw = out[i, 0]
+            bx = out[i, 1]
+            by = out[i, 2]
+            bz = out[i, 3]
+            out[i, 0] = aw * bw - ax * bx - ay * by - az * bz
+            out[i, 1] = aw * bx + ax * bw + ay * bz - az * by
+            out[i, 2] = aw * by - ax * bz + ay * bw + az * bx
+            out[i, 3] = aw * bz + ax * by - ay * bx + az * bw
+        if j < nj:
+            _steps_batch(X, j, j + 1, kind, centre, rho, vec, origin, axis, angle)
     return out
 
 
