@@ -251,18 +251,25 @@ def _position_step(P, G, F, err, mu, rotation, center, backtrack):
         if rot is not None and rot[0] < best[0]:
             best = rot
     bt = 0
-    if best[0] >= F and backtrack:
-        best = None
+    if f_t >= F and backtrack:
+        # the full translation does not lower F: halve v (doubling the admissible rho) while
+        # that keeps improving, and compare with the rotation (R-DIFF) as Algorithm 1 does
         scale = 1.0
-        for _ in range(_BACKTRACK):
+        shrunk = None
+        for i in range(_BACKTRACK):
             scale *= 0.5
             vs = v * scale
-            rho_t, f_t = _search(_translation_cost(P, G, c, vs), hi / scale)
-            bt += 1
-            if f_t < F:
-                best = (f_t, TRANSLATION, c, rho_t, vs, np.zeros(3))
+            rho_s, f_s = _search(_translation_cost(P, G, c, vs), hi / scale)
+            if shrunk is not None and f_s >= shrunk[0]:
                 break
-        if best is None:
+            if f_s < F and (shrunk is None or f_s < shrunk[0]):
+                shrunk = (f_s, TRANSLATION, c, rho_s, vs, np.zeros(3))
+                bt = i + 1
+        if shrunk is not None and shrunk[0] < best[0]:
+            best = shrunk
+        else:
+            bt = 0
+        if best[0] >= F:
             return None
     _, kind, c, rho, vec, origin = best
     P_new = _apply(P, kind, c, rho, vec, origin)
