@@ -904,6 +904,7 @@ def fit_cdiff(
         "gradient_estimate": g_exact,
         "lipschitz_lower_bound": lipschitz_lower_bound(P, G),
         "limited": False,
+        "swirls": int(m.Sw.shape[0]),
         "candidates": len(cands),
         "certified_fits": tries,
     }

@@ -88,6 +88,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         services.store.open()
+        # Evaluations run mapping's numba kernels in this process: load them off the event
+        # loop now rather than on the first request.
+        import threading
+
+        from server import fit_pool
+
+        threading.Thread(target=fit_pool.warm, name="replica-warmup", daemon=True).start()
         try:
             if settings.demo:
                 from server.demo import load_demo
@@ -100,8 +107,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             yield
         finally:
             rt.stop(services.runtime, services)
-            from server import fit_pool
-
             fit_pool.shutdown()
             services.store.close()
 

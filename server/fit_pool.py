@@ -31,9 +31,19 @@ def _get(workers: int) -> ProcessPoolExecutor:
                 _pool.shutdown(wait=False, cancel_futures=True)
             ctx = multiprocessing.get_context("forkserver")
             ctx.set_forkserver_preload(["numpy", "scipy", "mapping"])
-            _pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+            _pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=warm)
             _workers = workers
         return _pool
+
+
+def warm() -> None:
+    """Load (or compile) mapping's numba kernels once, so no fit or evaluation waits for the
+    compiler; a no-op when mapping publishes no `warmup`."""
+    import mapping
+
+    warmup = getattr(mapping, "warmup", None)
+    if callable(warmup):
+        warmup()
 
 
 def shutdown(wait: bool = True) -> None:

@@ -203,6 +203,8 @@ class ControlLoop:
         self._target_w_raw = np.zeros(3)
         self._target_interval_s = 0.0
         self._target_stamp = -np.inf
+        self._ref_p = np.zeros(3)
+        self._ref_q = np.array([1.0, 0.0, 0.0, 0.0])
         self._engaged = False
         self._estop = False
         self._fault: str | None = None
@@ -234,18 +236,25 @@ class ControlLoop:
         # thread runs (ticks may be late), the loop's clock when stepped with run_ticks.
         stamp = time.perf_counter() if self.running else self._t
         with self._lock:
-            if self._target_p is not None and stamp > self._target_stamp:
-                interval = stamp - self._target_stamp
-                self._target_v_raw = (p - self._target_p) / interval
-                dq = quat_mul_wxyz(q, quat_conj_wxyz(self._target_q))
-                self._target_w_raw = quat_log_wxyz(dq) / interval
-                self._target_interval_s = interval
-            elif self._target_p is None:
+            if self._target_p is None:
                 self._target_v_raw = np.zeros(3)
                 self._target_w_raw = np.zeros(3)
+                self._ref_p, self._ref_q, self._target_stamp = p, q, stamp
+            elif stamp - self._target_stamp >= 0.5 * self.dt_s:
+                # Differences over less than half a tick (a burst of targets after a stall)
+                # would turn timing noise into huge velocities: wait for a longer baseline.
+                interval = stamp - self._target_stamp
+                v = (p - self._ref_p) / interval
+                w = quat_log_wxyz(quat_mul_wxyz(q, quat_conj_wxyz(self._ref_q))) / interval
+                # A feed-forward is a hint, never a reason to move fast: bound it.
+                cap = 4.0 * self.config.max_speed_mps
+                n = float(np.linalg.norm(v))
+                self._target_v_raw = v if n <= cap else v * (cap / n)
+                self._target_w_raw = w
+                self._target_interval_s = interval
+                self._ref_p, self._ref_q, self._target_stamp = p, q, stamp
             self._target_p, self._target_q = p, q
             self._target_t = self._t
-            self._target_stamp = stamp
 
     def engage(self) -> None:
         """Engage the clutch: every arm starts from where it is and blends to its target."""

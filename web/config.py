@@ -24,6 +24,9 @@ class UIConfig:
     mesh_max_faces: triangles kept per distinct mesh (vertex clustering), so a headless
         browser receives the cell in seconds.
     nudge_step_m: step of the primary target's nudge buttons [m].
+    gil_switch_interval_s: when set, `sys.setswitchinterval` while the UI runs (restored on
+        stop): a shorter interval hands the GIL back to the control loop's thread sooner
+        when the UI's threads are busy (Python's default is 5 ms, longer than a 500 Hz tick).
     heartbeat: while engaged, re-send the target the controlling tab set at `pose_rate_hz`
         (the loop's watchdog stops the arms when the target goes quiet longer than its
         timeout; the heartbeat stops when the tab leaves or another source moves the target).
@@ -41,6 +44,7 @@ class UIConfig:
     mesh_max_faces: int = 1500
     nudge_step_m: float = 0.01
     heartbeat: bool = True
+    gil_switch_interval_s: float | None = None
     title: str = "replica operator"
 
     def __post_init__(self) -> None:
@@ -52,6 +56,9 @@ class UIConfig:
                 raise UIConfigError(f"{name}: must be a positive finite number, got {value!r}")
         if not (math.isfinite(self.gradient_cap) and self.gradient_cap > 1):
             raise UIConfigError(f"gradient_cap: must be > 1, got {self.gradient_cap!r}")
+        gil = self.gil_switch_interval_s
+        if gil is not None and not (math.isfinite(gil) and 0 < gil <= 0.1):
+            raise UIConfigError(f"gil_switch_interval_s: must be in (0, 0.1] s, got {gil!r}")
         if self.lattice_subdivisions < 1:
             raise UIConfigError(
                 f"lattice_subdivisions: must be >= 1, got {self.lattice_subdivisions}"

@@ -11,7 +11,6 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from web.errors import UIError
 from web.meshes import CellMeshes
@@ -71,21 +70,99 @@ class CellPoser:
                 )
             self._data.qpos[adr] = q
         mujoco.mj_kinematics(self._model, self._data)
+        # One vectorised conversion for every geom: per-asset scipy calls cost more than the
+        # kinematics itself.
+        all_wxyz = mat_to_wxyz(self._data.geom_xmat.reshape(-1, 3, 3))
         out = {}
         for key, ids in self._by_asset.items():
             pos = self._data.geom_xpos[ids].copy()
-            mats = self._data.geom_xmat[ids].reshape(-1, 3, 3)
-            wxyz = Rotation.from_matrix(mats).as_quat(scalar_first=True)
-            out[key] = AssetPoses(positions=pos, wxyz=wxyz)
+            out[key] = AssetPoses(positions=pos, wxyz=all_wxyz[ids])
         return out
 
     def geom_pose(self, geom_id: int) -> tuple[np.ndarray, np.ndarray]:
         """World pose of one geom at the last `pose` call: position (3,), wxyz (4,)."""
         pos = self._data.geom_xpos[geom_id].copy()
-        wxyz = Rotation.from_matrix(self._data.geom_xmat[geom_id].reshape(3, 3)).as_quat(
-            scalar_first=True
-        )
-        return pos, wxyz
+        return pos, mat_to_wxyz(self._data.geom_xmat[geom_id].reshape(3, 3))
+
+
+def mat_to_wxyz(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices (3, 3) or (N, 3, 3) -> unit quaternions wxyz (4,) / (N, 4), w >= 0.
+
+    Shepperd's method, vectorised: each row picks the largest of w, x, y, z as pivot.
+    """
+    R = np.asarray(R, dtype=float)
+    single = R.ndim == 2
+    M = R.reshape(-1, 3, 3)
+    tr = M[:, 0, 0] + M[:, 1, 1] + M[:, 2, 2]
+    diag = np.stack([tr, M[:, 0, 0], M[:, 1, 1], M[:, 2, 2]], axis=1)
+    pivot = np.argmax(diag, axis=1)
+    q = np.empty((M.shape[0], 4))
+    for k in range(4):
+        rows = pivot == k
+        if not np.any(rows):
+            continue
+        m = M[rows]
+        if k == 0:
+            s = 2.0 * np.sqrt(1.0 + tr[rows])
+            q[rows] = np.stack(
+                [
+                    0.25 * s,
+                    (m[:, 2, 1] - m[:, 1, 2]) / s,
+                    (m[:, 0, 2] - m[:, 2, 0]) / s,
+                    (m[:, 1, 0] - m[:, 0, 1]) / s,
+                ],
+                axis=1,
+            )
+        elif k == 1:
+            s = 2.0 * np.sqrt(1.0 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2])
+            q[rows] = np.stack(
+                [
+                    (m[:, 2, 1] - m[:, 1, 2]) / s,
+                    0.25 * s,
+                    (m[:, 0, 1] + m[:, 1, 0]) / s,
+                    (m[:, 0, 2] + m[:, 2, 0]) / s,
+                ],
+                axis=1,
+            )
+        elif k == 2:
+            s = 2.0 * np.sqrt(1.0 + m[:, 1, 1] - m[:, 0, 0] - m[:, 2, 2])
+            q[rows] = np.stack(
+                [
+                    (m[:, 0, 2] - m[:, 2, 0]) / s,
+                    (m[:, 0, 1] + m[:, 1, 0]) / s,
+                    0.25 * s,
+                    (m[:, 1, 2] + m[:, 2, 1]) / s,
+                ],
+                axis=1,
+            )
+        else:
+            s = 2.0 * np.sqrt(1.0 + m[:, 2, 2] - m[:, 0, 0] - m[:, 1, 1])
+            q[rows] = np.stack(
+                [
+                    (m[:, 1, 0] - m[:, 0, 1]) / s,
+                    (m[:, 0, 2] + m[:, 2, 0]) / s,
+                    (m[:, 1, 2] + m[:, 2, 1]) / s,
+                    0.25 * s,
+                ],
+                axis=1,
+            )
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return q[0] if single else q
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of wxyz quaternions (4,)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ]
+    )
 
 
 def transform_points(T_a_b: np.ndarray, p_b: np.ndarray) -> np.ndarray:
@@ -97,9 +174,9 @@ def transform_points(T_a_b: np.ndarray, p_b: np.ndarray) -> np.ndarray:
 
 def transform_wxyz(T_a_b: np.ndarray, wxyz_b: np.ndarray) -> np.ndarray:
     """Orientation (4,) wxyz of a frame given in b, expressed in a."""
-    R_ab = Rotation.from_matrix(np.asarray(T_a_b, dtype=float)[:3, :3])
-    q = R_ab * Rotation.from_quat(np.asarray(wxyz_b, dtype=float), scalar_first=True)
-    return q.as_quat(scalar_first=True)
+    q_b = np.asarray(wxyz_b, dtype=float)
+    q = quat_mul(mat_to_wxyz(np.asarray(T_a_b, dtype=float)[:3, :3]), q_b / np.linalg.norm(q_b))
+    return q if q[0] >= 0 else -q
 
 
 def invert(T_a_b: np.ndarray) -> np.ndarray:

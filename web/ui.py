@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -32,7 +33,7 @@ from web.lattice import Lattice, warped_lattice
 from web.meshes import CellMeshes, cell_meshes
 from web.ports import ActiveMap, MapPort, TeleopPort
 from web.posing import CellPoser, invert, transform_points, transform_wxyz
-from web.status import control_markdown, report_markdown, status_markdown
+from web.status import control_markdown, loop_state, report_markdown, status_markdown
 from web.widgets import (
     WidgetStates,
     label_of,
@@ -105,6 +106,7 @@ class _Panel:
     disengage: Any = None
     reset: Any = None
     estop: Any = None
+    safety: Any = None
     gripper_open: Any = None
     gripper_close: Any = None
     target: Any = None
@@ -166,6 +168,7 @@ class OperatorUI:
         self._map_ids: dict[str, Any] = {}
         self._ui_target: tuple[np.ndarray, np.ndarray] | None = None
         self._pushed: dict[str, Any] = {}
+        self._saved_switch_s: float | None = None
         self._T_world_ws = {arm.name: np.asarray(arm.T_world_workspace) for arm in cell.arms}
         self._T_ws_world = {name: invert(T) for name, T in self._T_world_ws.items()}
 
@@ -206,6 +209,9 @@ class OperatorUI:
             model, self._meshes, {arm.name: tuple(arm.joint_names) for arm in self.cell.arms}
         )
         self._stop.clear()
+        if self.config.gil_switch_interval_s is not None:
+            self._saved_switch_s = sys.getswitchinterval()
+            sys.setswitchinterval(self.config.gil_switch_interval_s)
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ui-worker")
         self._server = viser.ViserServer(
             host=self.config.host, port=self.config.port, verbose=False
@@ -239,6 +245,9 @@ class OperatorUI:
         if self._server is not None:
             server, self._server = self._server, None
             server.stop()
+        if self._saved_switch_s is not None:
+            sys.setswitchinterval(self._saved_switch_s)
+            self._saved_switch_s = None
 
     def __enter__(self) -> OperatorUI:
         return self.start()
@@ -348,7 +357,13 @@ class OperatorUI:
         client = panel.client
         gui = client.gui
         cid = client.client_id
-        panel.estop = gui.add_button("E-STOP", color="red", icon=None, hint="Stop every arm now")
+        # The e-stop lives in its own floating window, so scrolling or collapsing the control
+        # panel never hides it.
+        safety = gui.add_panel()
+        with safety.add_tab("Safety"):
+            panel.estop = gui.add_button("E-STOP", color="red", hint="Stop every arm now")
+            panel.safety = gui.add_markdown("")
+        safety.float(x=15, y=-15, width=260, height=130)
         panel.estop.on_click(
             lambda _e: self._command(cid, "estop", self.teleop.estop, any_tab=True)
         )
@@ -917,6 +932,9 @@ class OperatorUI:
                 panel.gizmo.disable_rotations = locked
             panel.shown = widgets
         if snap is not None:
+            panel.safety.content = f"**{loop_state(snap)}**" + (
+                f" · {snap.fault}" if snap.fault else ""
+            )
             panel.status.content = status_text if status_text is not None else status_markdown(snap)
             current = self._current_target()
             if current is not None and not panel.dragging:

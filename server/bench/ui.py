@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import math
+import sys
 import tempfile
 import threading
 import time
@@ -45,6 +46,31 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seconds", type=float, default=10.0, help="window per setting [s]")
     parser.add_argument("--warmup", type=float, default=3.0, help="settling time [s]")
     parser.add_argument("--radius", type=float, default=0.05, help="target circle radius [m]")
+    parser.add_argument(
+        "--switch-interval",
+        type=float,
+        default=None,
+        help="sys.setswitchinterval for the whole run [s] (default: Python's 5 ms)",
+    )
+    parser.add_argument(
+        "--viewport",
+        default="1100x720",
+        help="browser window WxH [px]; a tiny one separates the browsers' own rendering "
+        "cost (same machine) from the server's cost of serving them (default 1100x720)",
+    )
+    parser.add_argument(
+        "--browser-nice",
+        type=int,
+        default=0,
+        help="nice value for the chromium processes (19: they get only CPU the loop leaves, "
+        "as when operators' browsers run on other machines; default 0)",
+    )
+    parser.add_argument(
+        "--no-baseline",
+        dest="baseline",
+        action="store_false",
+        help="skip the first row (the same loop without the UI)",
+    )
     add_output_arguments(parser)
 
 
@@ -59,7 +85,7 @@ def _wait(predicate: Any, timeout_s: float, what: str) -> None:
 class _Stack:
     """create_app served by uvicorn on a free loopback port, in a thread."""
 
-    def __init__(self, data_dir: Path) -> None:
+    def __init__(self, data_dir: Path, ui: bool = True) -> None:
         import uvicorn
 
         from server.app import create_app
@@ -71,7 +97,9 @@ class _Stack:
             ui_port=0,
             api_token="bench-ui-token-0123456789abcdef",
             log_level="warning",
+            ui=ui,
         )
+        self.ui = ui
         self.app = create_app(settings)
         self.server = uvicorn.Server(
             uvicorn.Config(self.app, host="127.0.0.1", port=0, log_level="warning")
@@ -84,7 +112,7 @@ class _Stack:
         if not self.server.started:
             raise RuntimeError("bench ui: the server did not start")
         services = self.app.state.services
-        if services.runtime.loop is None or services.runtime.ui is None:
+        if services.runtime.loop is None or (self.ui and services.runtime.ui is None):
             raise RuntimeError(f"bench ui: loop or UI missing: {services.runtime.problems}")
         return services
 
@@ -119,27 +147,62 @@ class _Driver:
         self._thread.join(timeout=5)
 
 
+def _browser_cpu_s() -> float:
+    """CPU seconds used so far by every chromium process on the machine."""
+    import psutil
+
+    total = 0.0
+    for proc in psutil.process_iter(["name"]):
+        try:
+            if "chrom" in (proc.info["name"] or ""):
+                total += sum(proc.cpu_times()[:2])
+        except (psutil.NoSuchProcess, psutil.AccessDenied):
+            continue
+    return total
+
+
+def _renice_browsers(nice: int) -> None:
+    import psutil
+
+    for proc in psutil.process_iter(["name"]):
+        try:
+            if "chrom" in (proc.info["name"] or ""):
+                proc.nice(nice)
+        except (psutil.NoSuchProcess, psutil.AccessDenied):
+            continue
+
+
 def _measure(services: Any, seconds: float) -> dict[str, float]:
     loop, ui = services.runtime.loop, services.runtime.ui
+    stats = ui.stats if ui is not None else None
+    import psutil
+
+    me = psutil.Process()
+    c0, b0 = sum(me.cpu_times()[:2]), _browser_cpu_s()
     s0, w0 = loop.snapshot(), time.monotonic()
-    p0_ticks, p0_s = ui.stats.pose_ticks, ui.stats.pose_s_total
+    p0_ticks = stats.pose_ticks if stats else 0
+    p0_s = stats.pose_s_total if stats else 0.0
     rates = []
     end = w0 + seconds
     while time.monotonic() < end:
         time.sleep(0.25)
         rates.append(loop.snapshot().rate_hz)
     s1, w1 = loop.snapshot(), time.monotonic()
+    c1, b1 = sum(me.cpu_times()[:2]), _browser_cpu_s()
     wall = w1 - w0
-    poses = ui.stats.pose_ticks - p0_ticks
+    poses = stats.pose_ticks - p0_ticks if stats else 0
+    pose_s = stats.pose_s_total - p0_s if stats else 0.0
     return {
         "ticks_per_s": (s1.seq - s0.seq) / wall,
         "rate_hz": float(np.mean(rates)),
         "tick_p99_ms": float(s1.tick_p99_ms),
         "misses_per_s": (s1.deadline_misses - s0.deadline_misses) / wall,
         "ui_pose_hz": poses / wall,
-        "ui_pose_ms": 1e3 * (ui.stats.pose_s_total - p0_s) / poses if poses else math.nan,
+        "ui_pose_ms": 1e3 * pose_s / poses if poses else math.nan,
+        "server_cores": (c1 - c0) / wall,
+        "browser_cores": (b1 - b0) / wall,
         "fault": s1.fault,
-        "clients": len(ui.server.get_clients()),
+        "clients": len(ui.server.get_clients()) if ui is not None else 0,
     }
 
 
@@ -148,11 +211,23 @@ def run(args: argparse.Namespace) -> int:
     if not counts or counts[0] < 0:
         raise SystemExit("bench ui: --browsers needs counts >= 0, e.g. 0,1,3")
     results: list[dict[str, Any]] = []
+    if args.switch_interval is not None:
+        sys.setswitchinterval(args.switch_interval)
+    if args.baseline:
+        with tempfile.TemporaryDirectory(prefix="replica-bench-ui-") as tmp:
+            with _Stack(Path(tmp), ui=False) as svc:
+                svc.teleop.set_primary_target(CENTRE_M.tolist(), DOWN_WXYZ)
+                svc.teleop.engage()
+                with _Driver(svc.teleop, args.radius):
+                    time.sleep(args.warmup)
+                    results.append({"browsers": "no UI", **_measure(svc, args.seconds)})
+                svc.teleop.disengage()
+            print(f"bench ui: no UI: {results[-1]['ticks_per_s']:.1f} ticks/s", flush=True)
     with tempfile.TemporaryDirectory(prefix="replica-bench-ui-") as tmp, _Stack(Path(tmp)) as svc:
         svc.teleop.set_primary_target(CENTRE_M.tolist(), DOWN_WXYZ)
         svc.teleop.engage()
         with _Driver(svc.teleop, args.radius):
-            browsers = _Browsers(svc.runtime.ui)
+            browsers = _Browsers(svc.runtime.ui, _viewport(args.viewport), args.browser_nice)
             try:
                 for n in counts:
                     browsers.resize(n)
@@ -172,6 +247,8 @@ def run(args: argparse.Namespace) -> int:
         "misses/s",
         "UI pose Hz",
         "UI pose ms",
+        "server cores",
+        "browser cores",
     ]
     rows = [
         [
@@ -182,6 +259,8 @@ def run(args: argparse.Namespace) -> int:
             r["misses_per_s"],
             r["ui_pose_hz"],
             r["ui_pose_ms"],
+            r["server_cores"],
+            r["browser_cores"],
         ]
         for r in results
     ]
@@ -190,16 +269,38 @@ def run(args: argparse.Namespace) -> int:
             headers, rows, title=f"control loop with browsers on the UI (target {rate:g} Hz)"
         )
     )
-    write_json(args.json, "ui", {"target_rate_hz": rate, "seconds": args.seconds, "rows": results})
+    write_json(
+        args.json,
+        "ui",
+        {
+            "target_rate_hz": rate,
+            "seconds": args.seconds,
+            "switch_interval_s": sys.getswitchinterval(),
+            "viewport": args.viewport,
+            "browser_nice": args.browser_nice,
+            "rows": results,
+        },
+    )
     return 0
+
+
+def _viewport(text: str) -> dict[str, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise SystemExit(f"bench ui: --viewport must look like 1100x720, got {text!r}") from None
+    if w < 100 or h < 100:
+        raise SystemExit(f"bench ui: --viewport must be at least 100x100, got {text!r}")
+    return {"width": w, "height": h}
 
 
 class _Browsers:
     """Separate chromium processes, each with one UI tab."""
 
-    def __init__(self, ui: Any) -> None:
+    def __init__(self, ui: Any, viewport: dict[str, int], nice: int = 0) -> None:
         from playwright.sync_api import sync_playwright
 
+        self._viewport, self._nice = viewport, nice
         if not Path(CHROMIUM).exists():
             raise SystemExit(f"bench ui: {CHROMIUM} is not installed (Debian package chromium)")
         self._ui = ui
@@ -215,10 +316,11 @@ class _Browsers:
                 executable_path=CHROMIUM, headless=True, args=CHROMIUM_FLAGS, timeout=60_000
             )
             self._open.append(browser)
-            page = browser.new_page(viewport={"width": 1100, "height": 720})
+            page = browser.new_page(viewport=self._viewport)
             page.goto(self._ui.url, timeout=60_000)
-            page.get_by_role("button", name="E-STOP", exact=True).wait_for(timeout=60_000)
-            _wait(lambda b=before: len(self._ui.server.get_clients()) > b, 30, "the tab")
+            _wait(lambda b=before: len(self._ui.server.get_clients()) > b, 60, "the tab")
+            if self._nice:
+                _renice_browsers(self._nice)
 
     def close(self) -> None:
         self.resize(0)

@@ -211,6 +211,7 @@ class TeleopService:
                 self._forward(
                     self._loop.set_follower_map, robot, fitted, map_id=map_id, force=force
                 )
+                self._settle(lambda snap: _map_id_of(snap, robot) == map_id)
             now = self._clock()
             with self._store.transaction() as conn:
                 if map_id is None:
@@ -390,6 +391,11 @@ class TeleopService:
             stamp_s=self._clock(),
             seq=int(getattr(snap, "seq", self._seq)),
         )
+
+
+def _map_id_of(snap: Any, robot: str) -> Any:
+    rs = snap.robots.get(robot)
+    return None if rs is None else rs.map_id
 
 
 def _tuple(arr: Any) -> tuple[float, ...]:

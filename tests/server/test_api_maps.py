@@ -69,7 +69,8 @@ async def test_unknown_option_fails_the_fit_with_a_reason(cell):
 
 
 async def test_too_few_shared_keypoint_names_is_409(cell):
-    await cell.post(WS, json=workspace("other", "right_arm", {"a": [0.5, 0.2, 1.2]}))
+    others = {"a": [0.5, 0.2, 1.2], "b": [0.7, 0.2, 1.2], "c": [0.7, 0.4, 1.2]}
+    await cell.post(WS, json=workspace("other", "right_arm", others))
     r = await cell.post(MAPS, json={**FIT, "follower": "other"})
     assert r.status_code == 409
     assert r.json()["error"]["code"] == "too_few_shared_keypoints"

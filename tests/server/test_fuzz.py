@@ -55,11 +55,11 @@ FUZZ = settings(
 @schema.parametrize()
 @FUZZ
 def test_api_conforms_to_its_schema(case):
-    case.call_and_validate(headers=AUTH, excluded_checks=EXCLUDED)
+    case.call_and_validate(headers=dict(AUTH), excluded_checks=EXCLUDED)  # it mutates them
 
 
 @pytest.mark.slow
 @schema.parametrize()
 @settings(FUZZ, max_examples=150, derandomize=False)
 def test_api_conforms_to_its_schema_thoroughly(case):
-    case.call_and_validate(headers=AUTH, excluded_checks=EXCLUDED)
+    case.call_and_validate(headers=dict(AUTH), excluded_checks=EXCLUDED)  # it mutates them

@@ -62,7 +62,7 @@ def test_stream_sends_state_at_30_hz_or_more(live_server):
     try:
         first, rate_hz = asyncio.run(run())
     except (websockets.exceptions.WebSocketException, TimeoutError) as exc:
-        raise AssertionError(f"{exc}: {''.join(live_server.output[-30:])}") from exc
+        raise AssertionError(f"{exc}: {''.join(live_server.output)}") from exc
     assert first["type"] == "state"
     for key in ("engaged", "estop", "fault", "loop", "robots"):
         assert key in first

@@ -102,6 +102,13 @@ def test_dragging_the_gizmo_moves_the_follower_target_to_the_mapped_pose(clear, 
     wait_for(lambda: _follower_at_mapped_target(stack), 10, "the follower target")
     wait_for(lambda: stack.snapshot().robots["right_arm"].tracking_error_m < 0.01, 20, "tracking")
     screenshot(page, "02_gizmo_drag")
+    # A gizmo held still sends nothing, yet the loop's watchdog (0.2 s) stays quiet: the UI
+    # keeps the controlling tab's target alive ...
+    page.wait_for_timeout(1000)
+    assert stack.snapshot().engaged and stack.snapshot().fault is None
+    # ... until that tab gives up control: then the watchdog stops the arms.
+    page.get_by_role("button", name="Release control", exact=True).click()
+    wait_for(lambda: (stack.snapshot().fault or "").startswith("watchdog"), 10, "the watchdog")
 
 
 def test_switching_the_method_changes_follower_target_and_report(clear, tabs):

@@ -144,3 +144,20 @@ def test_frame_helpers_round_trip():
     q = Rotation.random(random_state=rng).as_quat(scalar_first=True)
     back = transform_wxyz(invert(T), transform_wxyz(T, q))
     assert abs(abs(np.dot(back, q)) - 1) < 1e-12
+
+
+def test_matrix_to_quaternion_matches_scipy_everywhere():
+    from scipy.spatial.transform import Rotation
+
+    from web.posing import mat_to_wxyz
+
+    rng = np.random.default_rng(11)
+    rots = Rotation.random(500, random_state=rng)
+    # Include the pivots' edge cases: half turns about each axis and the identity.
+    extra = Rotation.from_rotvec(np.pi * np.eye(3))
+    mats = np.concatenate([rots.as_matrix(), extra.as_matrix(), np.eye(3)[None]])
+    q = mat_to_wxyz(mats)
+    ref = Rotation.from_matrix(mats).as_quat(scalar_first=True)
+    assert np.all(np.abs(np.abs(np.sum(q * ref, axis=1)) - 1) < 1e-12)
+    assert np.all(q[:, 0] >= 0)
+    np.testing.assert_allclose(mat_to_wxyz(np.eye(3)), (1, 0, 0, 0))
