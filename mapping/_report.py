@@ -29,7 +29,9 @@ def measured_report(
     details: dict[str, Any] | None = None,
 ) -> FitReport:
     """Errors of the map at its keypoints; `converged=None` means "within the tolerances"."""
-    P = m._position(m.src)
+    # the numpy reference where a map has one: the same values to 1e-12, and a first fit in a
+    # process does not wait for the kernels' compiler
+    P = getattr(m, "_position_numpy", m._position)(m.src)
     if not np.isfinite(P).all():
         raise MappingError(
             f"src: method {method!r} produced NaN at the keypoints (degenerate input)"
@@ -38,7 +40,7 @@ def measured_report(
     o_mean = o_max = None
     o_err = None
     if src_wxyz is not None:
-        Q = m._orientation(m.src, src_wxyz)
+        Q = getattr(m, "_orientation_numpy", m._orientation)(m.src, src_wxyz)
         oe = quat.angle_between(Q, dst_wxyz)
         o_err = tuple(float(x) for x in oe)
         o_mean, o_max = float(oe.mean()), float(oe.max())
