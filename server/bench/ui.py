@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import math
+import os
 import sys
 import tempfile
 import threading
@@ -166,9 +167,12 @@ def _renice_browsers(nice: int) -> None:
 
     for proc in psutil.process_iter(["name"]):
         try:
-            if "chrom" in (proc.info["name"] or ""):
-                proc.nice(nice)
-        except (psutil.NoSuchProcess, psutil.AccessDenied):
+            if "chrom" not in (proc.info["name"] or ""):
+                continue
+            # Linux nice is per thread: renice every thread of the process.
+            for thread in proc.threads():
+                os.setpriority(os.PRIO_PROCESS, thread.id, nice)
+        except (psutil.NoSuchProcess, psutil.AccessDenied, ProcessLookupError, PermissionError):
             continue
 
 

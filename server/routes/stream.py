@@ -29,7 +29,10 @@ async def stream(ws: WebSocket) -> None:
     next_s = time.monotonic()
     try:
         while True:
-            state = await anyio.to_thread.run_sync(svc.teleop.state)
+            if svc.teleop.loop is not None:  # a snapshot copy: cheap, no database
+                state = svc.teleop.state()
+            else:
+                state = await anyio.to_thread.run_sync(svc.teleop.state)
             await ws.send_text(json.dumps({"type": "state", **state_json(state)}))
             next_s += period_s
             delay = next_s - time.monotonic()

@@ -108,3 +108,15 @@ def test_fit_report_reads_objects_and_json_mappings():
 def test_bad_config_names_the_field(kwargs, field):
     with pytest.raises(UIConfigError, match=field):
         UIConfig(**kwargs)
+
+
+def test_keypoints_take_the_paper_colours_by_name():
+    from web.ui import KEYPOINT_COLOURS, keypoint_colour
+
+    assert keypoint_colour("red", 3) == KEYPOINT_COLOURS["red"]
+    assert keypoint_colour("Yellow_block", 0) == KEYPOINT_COLOURS["yellow"]
+    # Unnamed colours cycle through the paper's four in order.
+    assert [keypoint_colour(f"k{i}", i) for i in range(5)] == [
+        *KEYPOINT_COLOURS.values(),
+        KEYPOINT_COLOURS["red"],
+    ]
