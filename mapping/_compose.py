@@ -121,8 +121,17 @@ def compose(
     center: str = "centroid",
     tol_rad: float = 0.01,
     backtrack: bool = True,
+    stop_on: str = "mean",
 ) -> ComposeResult:
-    """Run Algorithm 1 from start positions P0 (K, 3) to goals G (K, 3)."""
+    """Run Algorithm 1 from start positions P0 (K, 3) to goals G (K, 3).
+
+    `stop_on` picks the position stopping test: `"mean"` (eq. F_position below tol_m, the
+    paper's) or `"max"` (every keypoint within tol_m). Steps minimise F_position either way.
+    """
+
+    def stop_value(err: np.ndarray) -> float:
+        return float(err.max()) if stop_on == "max" else float(err.mean())
+
     K = P0.shape[0]
     P = P0.copy()
     Q = None if Q0 is None else Q0.copy()
@@ -156,7 +165,7 @@ def compose(
         d_min, span = 0.1, 0.1
 
     for _ in range(max_iterations):
-        pos_todo = tol_m <= F and not pos_stalled
+        pos_todo = tol_m <= stop_value(err) and not pos_stalled
         ori_todo = Q is not None and tol_rad <= FO and not ori_stalled
         if not pos_todo and not ori_todo:
             break
@@ -207,12 +216,12 @@ def compose(
         # (both lists grow together while both are active; once one stops it never restarts,
         # and orientation steps past the last position step see the final positions).
 
-    res.converged = tol_m > F and (Q is None or tol_rad > FO)
+    res.converged = tol_m > stop_value(err) and (Q is None or tol_rad > FO)
     if not res.converged:
         parts = []
-        if tol_m <= F:
+        if tol_m <= stop_value(err):
             parts.append(
-                f"position error {F * 1e3:.3g} mm >= tol_m"
+                f"position error ({stop_on}) {stop_value(err) * 1e3:.3g} mm >= tol_m"
                 + (" (no step lowers it)" if pos_stalled else f" after {len(kinds)} steps")
             )
         if Q is not None and tol_rad <= FO:

@@ -18,13 +18,17 @@ MIN_KEYPOINTS = 1
 DEFAULT_MU = 0.6
 
 
-def check_common_options(tol_m, max_iterations, mu, tol_rad, backtrack) -> tuple:
+STOP_ON = ("mean", "max")
+
+
+def check_common_options(tol_m, max_iterations, mu, tol_rad, backtrack, stop_on) -> tuple:
     return (
         validate.positive("tol_m", tol_m),
         validate.count("max_iterations", max_iterations, minimum=0),
         validate.positive("mu", mu, upper=1.0),
         validate.positive("tol_rad", tol_rad),
         validate.flag("backtrack", backtrack),
+        validate.choice("stop_on", stop_on, STOP_ON),
     )
 
 
@@ -39,10 +43,12 @@ def fit_diff(
     mu: float = DEFAULT_MU,
     tol_rad: float = 0.01,
     backtrack: bool = True,
+    stop_on: str = "mean",
 ) -> StepMap:
     """Fit DIFF.
 
-    Options: `tol_m` [m] stop when eq. (F_position) (mean keypoint error) is below it;
+    Options: `tol_m` [m] stop when eq. (F_position) (mean keypoint error; with
+    `stop_on="max"`, the largest keypoint error) is below it;
     `max_iterations` the most RBF compositions (J_max); `mu` in (0, 1) the safety factor of
     the bound `rho < mu e^(1/2) / (sqrt(2) |v|)` (each step has det J >= 1 - mu); `tol_rad`
     [rad] orientation stopping tolerance on the mean rotation angle error; `backtrack` halve v
@@ -50,8 +56,8 @@ def fit_diff(
     anyway, as Algorithm 1 reads, so the error may grow).
     """
     t0 = time.perf_counter()
-    tol_m, max_iterations, mu, tol_rad, backtrack = check_common_options(
-        tol_m, max_iterations, mu, tol_rad, backtrack
+    tol_m, max_iterations, mu, tol_rad, backtrack, stop_on = check_common_options(
+        tol_m, max_iterations, mu, tol_rad, backtrack, stop_on
     )
     res = compose(
         src,
@@ -64,6 +70,7 @@ def fit_diff(
         rotation=False,
         tol_rad=tol_rad,
         backtrack=backtrack,
+        stop_on=stop_on,
     )
     m = StepMap(
         method="diff",
@@ -83,6 +90,6 @@ def fit_diff(
         tol_m,
         tol_rad,
         t0,
-        details={"mu": mu, "backtracked_steps": res.n_backtracked},
+        details={"mu": mu, "backtracked_steps": res.n_backtracked, "stop_on": stop_on},
     )
     return m

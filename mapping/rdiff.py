@@ -35,13 +35,14 @@ def fit_rdiff(
     mu: float = DEFAULT_MU,
     tol_rad: float = 0.01,
     backtrack: bool = True,
+    stop_on: str = "mean",
     center: str = "centroid",
 ) -> StepMap:
     """Fit R-DIFF. Options as `fit_diff`, plus `center`: the orbital rotation's centre,
     `"centroid"` (of the keypoints entering the step; default) or `"origin"` (world origin)."""
     t0 = time.perf_counter()
-    tol_m, max_iterations, mu, tol_rad, backtrack = check_common_options(
-        tol_m, max_iterations, mu, tol_rad, backtrack
+    tol_m, max_iterations, mu, tol_rad, backtrack, stop_on = check_common_options(
+        tol_m, max_iterations, mu, tol_rad, backtrack, stop_on
     )
     center = validate.choice("center", center, CENTERS)
     res = compose(
@@ -56,6 +57,7 @@ def fit_rdiff(
         center=center,
         tol_rad=tol_rad,
         backtrack=backtrack,
+        stop_on=stop_on,
     )
     m = StepMap(
         method="rdiff",
@@ -77,6 +79,7 @@ def fit_rdiff(
         t0,
         details={
             "mu": mu,
+            "stop_on": stop_on,
             "center": center,
             "rotation_steps": res.n_rotation,
             "backtracked_steps": res.n_backtracked,

@@ -239,6 +239,7 @@ def fit_tadiff(
     mu: float = DEFAULT_MU,
     tol_rad: float = 0.01,
     backtrack: bool = True,
+    stop_on: str = "mean",
     twist: str = "true",
     rho_sig: float = DEFAULT_RHO_SIG,
     reflections: bool = True,
@@ -248,8 +249,8 @@ def fit_tadiff(
     folds), `rho_sig` [1/m] the twist sharpness, `reflections` whether the candidates include
     reflections (a reflected map is orientation-reversing)."""
     t0 = time.perf_counter()
-    tol_m, max_iterations, mu, tol_rad, backtrack = check_common_options(
-        tol_m, max_iterations, mu, tol_rad, backtrack
+    tol_m, max_iterations, mu, tol_rad, backtrack, stop_on = check_common_options(
+        tol_m, max_iterations, mu, tol_rad, backtrack, stop_on
     )
     twist_mode = validate.choice("twist", twist, TWISTS)
     rho_sig = validate.positive("rho_sig", rho_sig)
@@ -269,6 +270,7 @@ def fit_tadiff(
         rotation=False,
         tol_rad=tol_rad,
         backtrack=backtrack,
+        stop_on=stop_on,
     )
     m = StepMap(
         method="tadiff",
@@ -294,6 +296,7 @@ def fit_tadiff(
         message=res.message,
         details={
             "mu": mu,
+            "stop_on": stop_on,
             "twist": twist_mode,
             "rho_sig": rho_sig,
             "reflections": reflections,

@@ -39,6 +39,8 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "rdiff:origin": ("rdiff", {"center": "origin"}),
     "tadiff:paper-twist": ("tadiff", {"twist": "paper"}),
     "tadiff:no-reflections": ("tadiff", {"reflections": False}),
+    # not the paper's rule: every keypoint within tol_m, not only their mean
+    "tadiff:stop-max": ("tadiff", {"stop_on": "max"}),
 }
 
 
