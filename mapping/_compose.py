@@ -121,7 +121,7 @@ def compose(
     center: str = "centroid",
     tol_rad: float = 0.01,
     backtrack: bool = True,
-    stop_on: str = "mean",
+    stop_on: str = "max",
 ) -> ComposeResult:
     """Run Algorithm 1 from start positions P0 (K, 3) to goals G (K, 3).
 

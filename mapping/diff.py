@@ -43,12 +43,12 @@ def fit_diff(
     mu: float = DEFAULT_MU,
     tol_rad: float = 0.01,
     backtrack: bool = True,
-    stop_on: str = "mean",
+    stop_on: str = "max",
 ) -> StepMap:
     """Fit DIFF.
 
-    Options: `tol_m` [m] stop when eq. (F_position) (mean keypoint error; with
-    `stop_on="max"`, the largest keypoint error) is below it;
+    Options: `tol_m` [m] stop when every keypoint is within it (`stop_on="max"`, the default)
+    or, as the paper does, when eq. (F_position), the mean keypoint error, is (`"mean"`);
     `max_iterations` the most RBF compositions (J_max); `mu` in (0, 1) the safety factor of
     the bound `rho < mu e^(1/2) / (sqrt(2) |v|)` (each step has det J >= 1 - mu); `tol_rad`
     [rad] orientation stopping tolerance on the mean rotation angle error; `backtrack` halve v

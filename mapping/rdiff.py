@@ -35,7 +35,7 @@ def fit_rdiff(
     mu: float = DEFAULT_MU,
     tol_rad: float = 0.01,
     backtrack: bool = True,
-    stop_on: str = "mean",
+    stop_on: str = "max",
     center: str = "centroid",
 ) -> StepMap:
     """Fit R-DIFF. Options as `fit_diff`, plus `center`: the orbital rotation's centre,

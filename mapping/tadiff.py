@@ -239,7 +239,7 @@ def fit_tadiff(
     mu: float = DEFAULT_MU,
     tol_rad: float = 0.01,
     backtrack: bool = True,
-    stop_on: str = "mean",
+    stop_on: str = "max",
     twist: str = "true",
     rho_sig: float = DEFAULT_RHO_SIG,
     reflections: bool = True,

@@ -25,8 +25,6 @@ RIGHT_KEYPOINTS = {
     "yellow": (0.50, 0.40, 1.20),
 }
 DEMO_METHOD = "tadiff"
-# every keypoint within tol_m, not only their mean (the paper's rule leaves red 12.9 mm off)
-DEMO_OPTIONS = {"stop_on": "max"}
 _META_KEY = "demo_loaded"
 
 
@@ -50,11 +48,7 @@ def load_demo(services: Any) -> bool:
             ws.create(name, robot, "workspace", keypoints)
     try:
         existing = services.maps.list(primary="left", follower="right")
-        record = (
-            existing[0]
-            if existing
-            else services.maps.create("left", "right", DEMO_METHOD, DEMO_OPTIONS)
-        )
+        record = existing[0] if existing else services.maps.create("left", "right", DEMO_METHOD)
         services.teleop.assign_map("right_arm", record.id)
         log.info("demo: map %s (%s) left -> right drives right_arm", record.id, record.method)
     except (ServerError, ImportError) as exc:

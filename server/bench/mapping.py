@@ -39,8 +39,10 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "rdiff:origin": ("rdiff", {"center": "origin"}),
     "tadiff:paper-twist": ("tadiff", {"twist": "paper"}),
     "tadiff:no-reflections": ("tadiff", {"reflections": False}),
-    # not the paper's rule: every keypoint within tol_m, not only their mean
-    "tadiff:stop-max": ("tadiff", {"stop_on": "max"}),
+    # the paper's stopping rule: the mean keypoint error below tol_m (replica: every keypoint)
+    "diff:stop-mean": ("diff", {"stop_on": "mean"}),
+    "rdiff:stop-mean": ("rdiff", {"stop_on": "mean"}),
+    "tadiff:stop-mean": ("tadiff", {"stop_on": "mean"}),
 }
 
 

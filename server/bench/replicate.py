@@ -29,9 +29,6 @@ DEFAULT_METHODS = ("diff", "rdiff", "tadiff")
 DOWN_WXYZ = np.array([0.0, 1.0, 0.0, 0.0])
 
 
-_PAPER_METHODS = ("diff", "rdiff", "tadiff")
-
-
 def configure(parser: argparse.ArgumentParser) -> None:
     add_output_arguments(parser)
     parser.add_argument("--png", type=Path, default=None, help="write the figure (PNG) here")
@@ -334,9 +331,7 @@ def run(args: argparse.Namespace) -> int:
     rows = []
     for method in methods:
         t0 = time.perf_counter()
-        # Every target must be hit, so the paper's methods stop when every keypoint is within
-        # tol_m (their default stops on the mean and leaves one keypoint up to 13 mm off).
-        m = fit(method, src, dst, **({"stop_on": "max"} if method in _PAPER_METHODS else {}))
+        m = fit(method, src, dst)
         fit_s = time.perf_counter() - t0
         quality = map_quality(m, (0.2, -0.2, 0.85), (1.0, 0.8, 1.45), spacing=0.02)
         common = dict(
