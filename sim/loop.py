@@ -25,6 +25,7 @@ velocity estimates and the twin's physics stay in step with the world even when 
 from __future__ import annotations
 
 import contextlib
+import os
 import sys
 import threading
 import time
@@ -189,6 +190,8 @@ class ControlLoop:
         self._lock = threading.RLock()
         self._stats = _Stats(cfg.stats_window)
         self._thread: threading.Thread | None = None
+        #: whether the loop's thread got `config.thread_nice` (None until it starts)
+        self.priority_raised: bool | None = None
         self._stop_event = threading.Event()
         self._stepping = threading.Lock()  # one ticker at a time (thread or run_ticks)
         self._listeners: list[Any] = []
@@ -443,7 +446,19 @@ class ControlLoop:
         """The latest state (immutable; cheap; any thread)."""
         return self._snapshot
 
+    def _raise_priority(self) -> None:
+        nice = self.config.thread_nice
+        if nice is None:
+            return
+        try:
+            # On Linux a thread is a schedulable task: this touches only the loop's thread.
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+            self.priority_raised = True
+        except (PermissionError, OSError, AttributeError):
+            self.priority_raised = False
+
     def _run(self) -> None:
+        self._raise_priority()
         period = self.dt_s
         next_t = time.perf_counter()
         prev_start: float | None = None

@@ -52,6 +52,10 @@ class LoopConfig:
     switch_interval_s: float | None = 0.0005
     """Python's thread switch interval while the loop's thread runs (`sys.setswitchinterval`;
     the default 5 ms would let any busy thread delay a 2 ms tick); None leaves it alone."""
+    thread_nice: int | None = -10
+    """Nice value asked for the loop's own OS thread, so browsers or fits on the same machine
+    do not starve it (needs root or CAP_SYS_NICE; otherwise the thread keeps the process's
+    and the snapshot says `priority_raised: False`); None leaves it alone."""
 
     def __post_init__(self) -> None:
         positive = (
@@ -86,6 +90,13 @@ class LoopConfig:
         if si is not None and (not isinstance(si, int | float) or not 0 < si <= 0.1):
             raise SimError(
                 f"loop config: switch_interval_s must be in (0, 0.1] s or None, got {si!r}"
+            )
+        nice = self.thread_nice
+        if nice is not None and (
+            isinstance(nice, bool) or not isinstance(nice, int) or not -20 <= nice <= 19
+        ):
+            raise SimError(
+                f"loop config: thread_nice must be an integer in [-20, 19], got {nice!r}"
             )
         if int(self.stats_window) < 10:
             raise SimError("loop config: stats_window must be >= 10 ticks")

@@ -347,3 +347,29 @@ def test_backend_failure_stops_and_disengages(make_loop):
     assert not s.engaged
     assert s.fault.startswith("backend:") and "closed" in s.fault
     assert s.robots["left_arm"].actual_position is None
+
+
+def test_loop_thread_priority_is_raised_only_for_its_own_thread():
+    import os
+    import threading
+    import time
+
+    from sim import paper_cell
+
+    with pytest.raises(SimError, match="thread_nice"):
+        LoopConfig(thread_nice=40)
+    cell = paper_cell()
+    loop = ControlLoop(cell, MujocoBackend(cell), LoopConfig(thread_nice=-5))
+    before = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    loop.start()
+    try:
+        deadline = time.monotonic() + 10
+        while loop.priority_raised is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert loop.priority_raised is (os.geteuid() == 0)
+        if loop.priority_raised:
+            assert os.getpriority(os.PRIO_PROCESS, loop._thread.native_id) == -5
+    finally:
+        loop.stop()
+    # the calling thread (and so the process's other threads) keep their priority
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == before
