@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from sim.poses import quat_mul_wxyz
 from web.errors import UIError
 from web.meshes import CellMeshes
 
@@ -151,20 +152,6 @@ def mat_to_wxyz(R: np.ndarray) -> np.ndarray:
     return q[0] if single else q
 
 
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of wxyz quaternions (4,)."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ]
-    )
-
-
 def transform_points(T_a_b: np.ndarray, p_b: np.ndarray) -> np.ndarray:
     """Points (3,) or (..., 3) from frame b into frame a."""
     T = np.asarray(T_a_b, dtype=float)
@@ -175,7 +162,8 @@ def transform_points(T_a_b: np.ndarray, p_b: np.ndarray) -> np.ndarray:
 def transform_wxyz(T_a_b: np.ndarray, wxyz_b: np.ndarray) -> np.ndarray:
     """Orientation (4,) wxyz of a frame given in b, expressed in a."""
     q_b = np.asarray(wxyz_b, dtype=float)
-    q = quat_mul(mat_to_wxyz(np.asarray(T_a_b, dtype=float)[:3, :3]), q_b / np.linalg.norm(q_b))
+    q_a_b = mat_to_wxyz(np.asarray(T_a_b, dtype=float)[:3, :3])
+    q = quat_mul_wxyz(q_a_b, q_b / np.linalg.norm(q_b))
     return q if q[0] >= 0 else -q
 
 
