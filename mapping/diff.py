@@ -55,6 +55,39 @@ def fit_diff(
     when no admissible step lowers the error (False: apply the F-minimising admissible step
     anyway, as Algorithm 1 reads, so the error may grow).
     """
+    return fit_algorithm1(
+        "diff",
+        src,
+        dst,
+        src_wxyz,
+        dst_wxyz,
+        tol_m=tol_m,
+        max_iterations=max_iterations,
+        mu=mu,
+        tol_rad=tol_rad,
+        backtrack=backtrack,
+        stop_on=stop_on,
+        rotation=False,
+    )
+
+
+def fit_algorithm1(
+    method: str,
+    src: np.ndarray,
+    dst: np.ndarray,
+    src_wxyz: np.ndarray | None,
+    dst_wxyz: np.ndarray | None,
+    *,
+    tol_m: float,
+    max_iterations: int,
+    mu: float,
+    tol_rad: float,
+    backtrack: bool,
+    stop_on: str,
+    rotation: bool,
+    center: str = "centroid",
+) -> StepMap:
+    """Algorithm 1 from the keypoints themselves: DIFF (`rotation=False`) or R-DIFF."""
     t0 = time.perf_counter()
     tol_m, max_iterations, mu, tol_rad, backtrack, stop_on = check_common_options(
         tol_m, max_iterations, mu, tol_rad, backtrack, stop_on
@@ -67,29 +100,24 @@ def fit_diff(
         tol_m=tol_m,
         max_iterations=max_iterations,
         mu=mu,
-        rotation=False,
+        rotation=rotation,
+        center=center,
         tol_rad=tol_rad,
         backtrack=backtrack,
         stop_on=stop_on,
     )
     m = StepMap(
-        method="diff",
+        method=method,
         src=src,
         dst=dst,
         report=None,
         steps=res.steps,
         has_orientation=src_wxyz is not None,
     )
+    details = {"mu": mu, "stop_on": stop_on, "backtracked_steps": res.n_backtracked}
+    if rotation:
+        details |= {"center": center, "rotation_steps": res.n_rotation}
     m.report = step_map_report(
-        m,
-        "diff",
-        res,
-        dst,
-        src_wxyz,
-        dst_wxyz,
-        tol_m,
-        tol_rad,
-        t0,
-        details={"mu": mu, "backtracked_steps": res.n_backtracked, "stop_on": stop_on},
+        m, method, res, dst, src_wxyz, dst_wxyz, tol_m, tol_rad, t0, details=details
     )
     return m

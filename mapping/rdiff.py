@@ -10,14 +10,10 @@ length at the centre); rho is searched inside `mu` times that bound.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
 from mapping import validate
-from mapping._compose import compose
-from mapping._report import step_map_report
-from mapping.diff import DEFAULT_MU, check_common_options
+from mapping.diff import DEFAULT_MU, fit_algorithm1
 from mapping.steps import StepMap
 
 MIN_KEYPOINTS = 2
@@ -40,12 +36,9 @@ def fit_rdiff(
 ) -> StepMap:
     """Fit R-DIFF. Options as `fit_diff`, plus `center`: the orbital rotation's centre,
     `"centroid"` (of the keypoints entering the step; default) or `"origin"` (world origin)."""
-    t0 = time.perf_counter()
-    tol_m, max_iterations, mu, tol_rad, backtrack, stop_on = check_common_options(
-        tol_m, max_iterations, mu, tol_rad, backtrack, stop_on
-    )
     center = validate.choice("center", center, CENTERS)
-    res = compose(
+    return fit_algorithm1(
+        "rdiff",
         src,
         dst,
         src_wxyz,
@@ -53,36 +46,9 @@ def fit_rdiff(
         tol_m=tol_m,
         max_iterations=max_iterations,
         mu=mu,
-        rotation=True,
-        center=center,
         tol_rad=tol_rad,
         backtrack=backtrack,
         stop_on=stop_on,
+        rotation=True,
+        center=center,
     )
-    m = StepMap(
-        method="rdiff",
-        src=src,
-        dst=dst,
-        report=None,
-        steps=res.steps,
-        has_orientation=src_wxyz is not None,
-    )
-    m.report = step_map_report(
-        m,
-        "rdiff",
-        res,
-        dst,
-        src_wxyz,
-        dst_wxyz,
-        tol_m,
-        tol_rad,
-        t0,
-        details={
-            "mu": mu,
-            "stop_on": stop_on,
-            "center": center,
-            "rotation_steps": res.n_rotation,
-            "backtracked_steps": res.n_backtracked,
-        },
-    )
-    return m
