@@ -19,7 +19,7 @@ import numpy as np
 
 from mapping import quat
 from mapping._report import measured_report
-from mapping.base import Map
+from mapping.base import FitReport, Map
 from mapping.errors import MappingError
 
 MIN_KEYPOINTS = 3
@@ -91,14 +91,11 @@ def _kabsch(P: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return R, gc - R @ pc
 
 
-def fit_kabsch(src, dst, src_wxyz, dst_wxyz) -> RigidMap:
-    """The best rigid motion (rotation + translation, least squares; no options)."""
-    t0 = time.perf_counter()
-    R, t = _kabsch(src, dst)
-    m = RigidMap(A=R, t=t, Rq=R, method="kabsch", src=src, dst=dst, report=None)
-    m.report = measured_report(
+def _closed_form_report(m, method, dst, src_wxyz, dst_wxyz, t0, details=None) -> FitReport:
+    """Report of a one-shot fit: no iterations, "converged" means within the paper's 5 mm."""
+    return measured_report(
         m,
-        "kabsch",
+        method,
         dst,
         src_wxyz,
         dst_wxyz,
@@ -107,7 +104,16 @@ def fit_kabsch(src, dst, src_wxyz, dst_wxyz) -> RigidMap:
         tol_m=0.005,
         tol_rad=0.01,
         t0=t0,
+        details=details,
     )
+
+
+def fit_kabsch(src, dst, src_wxyz, dst_wxyz) -> RigidMap:
+    """The best rigid motion (rotation + translation, least squares; no options)."""
+    t0 = time.perf_counter()
+    R, t = _kabsch(src, dst)
+    m = RigidMap(A=R, t=t, Rq=R, method="kabsch", src=src, dst=dst, report=None)
+    m.report = _closed_form_report(m, "kabsch", dst, src_wxyz, dst_wxyz, t0)
     return m
 
 
@@ -124,17 +130,13 @@ def fit_affine(src, dst, src_wxyz, dst_wxyz) -> AffineMap:
     if S[-1] > 1e-12 * max(S[0], 1e-300) and np.linalg.det(A) > 0:
         Rq = U @ Vt
     m = AffineMap(A=A, t=t, Rq=Rq, method="affine", src=src, dst=dst, report=None)
-    m.report = measured_report(
+    m.report = _closed_form_report(
         m,
         "affine",
         dst,
         src_wxyz,
         dst_wxyz,
-        iterations=0,
-        converged=None,
-        tol_m=0.005,
-        tol_rad=0.01,
-        t0=t0,
+        t0,
         details={"rank": int(rank), "det": float(np.linalg.det(A))},
     )
     return m
@@ -231,16 +233,5 @@ def fit_tps(src, dst, src_wxyz, dst_wxyz) -> ThinPlateMap:
     )
     if not np.isfinite(m.coeffs).all():
         raise MappingError("src: the thin-plate spline produced NaN for these keypoints")
-    m.report = measured_report(
-        m,
-        "tps",
-        dst,
-        src_wxyz,
-        dst_wxyz,
-        iterations=0,
-        converged=None,
-        tol_m=0.005,
-        tol_rad=0.01,
-        t0=t0,
-    )
+    m.report = _closed_form_report(m, "tps", dst, src_wxyz, dst_wxyz, t0)
     return m
