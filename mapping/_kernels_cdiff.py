@@ -81,10 +81,11 @@ def _swirl(
     D: np.ndarray,
 ) -> tuple[float, float, float]:
     """Swirl j: y -> o + R(sign theta, w) (y - o) with e = y - o, z = w . e, rho^2 = |e|^2 -
-    z^2 and theta = theta0 exp(-c_rho (rho^2 - r0^2) - c_z z^2); into D its Jacobian
-    R + (w x R e) (x) grad(theta) (det = 1: grad theta is normal to w x e).
+    z^2, delta = rho^2 - r0^2 and theta = theta0 exp(-c_rho delta - c_q delta^2 - c_z z^2);
+    into D its Jacobian R + (w x R e) (x) grad(theta) (det = 1: grad theta is normal to
+    w x e).
 
-    Sw[j] = (o (3), w (3, unit), theta0, c_rho, r0^2, c_z).
+    Sw[j] = (o (3), w (3, unit), theta0, c_rho, r0^2, c_z, c_q).
     """
     e0 = y0 - Sw[j, 0]
     e1 = y1 - Sw[j, 1]
@@ -94,9 +95,11 @@ def _swirl(
     w2 = Sw[j, 5]
     c2s = Sw[j, 7]
     cz = Sw[j, 9]
+    cq = Sw[j, 10]
     z = w0 * e0 + w1 * e1 + w2 * e2
     rho2 = e0 * e0 + e1 * e1 + e2 * e2 - z * z
-    th = sign * Sw[j, 6] * math.exp(-c2s * (rho2 - Sw[j, 8]) - cz * z * z)
+    dl = rho2 - Sw[j, 8]
+    th = sign * Sw[j, 6] * math.exp(-c2s * dl - cq * dl * dl - cz * z * z)
     c = math.cos(th)
     sn = math.sin(th)
     wd = z
@@ -117,13 +120,15 @@ def _swirl(
         D[2, 0] = -sn * w1 + (1.0 - c) * w2 * w0
         D[2, 1] = sn * w0 + (1.0 - c) * w2 * w1
         D[2, 2] = c + (1.0 - c) * w2 * w2
-        # + (w x R e) (x) grad theta, grad theta = -2 theta (c_rho e + (c_z - c_rho) z w)
+        # + (w x R e) (x) grad theta, grad theta = -2 theta (a e + (c_z - a) z w) with
+        # a = c_rho + 2 c_q delta (grad rho^2 = 2 (e - z w))
         u0 = w1 * r2 - w2 * r1
         u1 = w2 * r0 - w0 * r2
         u2 = w0 * r1 - w1 * r0
-        g0 = -2.0 * th * (c2s * e0 + (cz - c2s) * z * w0)
-        g1 = -2.0 * th * (c2s * e1 + (cz - c2s) * z * w1)
-        g2 = -2.0 * th * (c2s * e2 + (cz - c2s) * z * w2)
+        ar = c2s + 2.0 * cq * dl
+        g0 = -2.0 * th * (ar * e0 + (cz - ar) * z * w0)
+        g1 = -2.0 * th * (ar * e1 + (cz - ar) * z * w1)
+        g2 = -2.0 * th * (ar * e2 + (cz - ar) * z * w2)
         D[0, 0] += u0 * g0
         D[0, 1] += u0 * g1
         D[0, 2] += u0 * g2
@@ -149,7 +154,7 @@ def eval_points(
     J: np.ndarray,
 ) -> None:
     """Positions Y (N, 3) and, when want_jac, Jacobians J (N, 3, 3) of X (N, 3):
-    affine, then the swirls Sw (n, 10), then the steps."""
+    affine, then the swirls Sw (n, 11), then the steps."""
     S = C.shape[0]
     D = np.zeros((3, 3))
     M = np.zeros((3, 3))

@@ -121,26 +121,64 @@ class Certificate:
             raise MappingError(f"d: malformed cdiff certificate ({exc})") from None
 
 
+#: columns of a swirl: o (3), w (3, unit), theta0, c_rho, r0^2, c_z, c_q
+SWIRL_COLUMNS = 11
+
+
+def as_swirls(a: Any) -> np.ndarray:
+    """Swirl parameters as a contiguous (n, 11) array; rows of 10 (maps saved before the
+    c_q column existed) get c_q = 0, the profile they were built with."""
+    a = np.asarray(a, dtype=float)
+    if a.size == 0:
+        return np.zeros((0, SWIRL_COLUMNS))
+    a = a.reshape(1, -1) if a.ndim == 1 else a.reshape(a.shape[0], -1)
+    if a.shape[1] == SWIRL_COLUMNS - 1:
+        a = np.concatenate([a, np.zeros((a.shape[0], 1))], axis=1)
+    if a.shape[1] != SWIRL_COLUMNS:
+        raise ValueError(f"swirls need {SWIRL_COLUMNS} columns, got {a.shape[1]}")
+    return np.ascontiguousarray(a)
+
+
 def swirl_gradient_bound(sw: np.ndarray) -> float:
-    """sup ||J|| of a swirl: ||J|| <= 1 + rho |grad theta| with theta = theta0 exp(c_rho r0^2)
-    exp(-c_rho rho^2) exp(-c_z z^2), and max x e^-x = 1/e, max x e^(-x^2) = 1 / sqrt(2 e):
-    1 + 2 theta0 exp(c_rho r0^2) (1/e + sqrt(c_z / c_rho) / (2 e))."""
+    """sup ||J|| of a swirl: ||J|| <= 1 + rho |grad theta| (J = R + (w x R e) (x) grad theta,
+    |w x R e| = rho), with theta = theta0 exp(-c_rho D - c_q D^2 - c_z z^2), D = rho^2 - r0^2
+    >= -r0^2, and rho |grad theta| <= 2 theta (|c_rho + 2 c_q D| rho^2 + c_z |z| rho).
+
+    c_q = 0 (the Gaussian about the axis): with max x e^-x = 1/e and max x e^(-x^2) =
+    1 / sqrt(2 e), 1 + 2 theta0 exp(c_rho r0^2) (1/e + sqrt(c_z / c_rho) / (2 e)).
+    c_q > 0 (a ring): write -c_rho D - c_q D^2 = h - c_q X^2 with X = D + c_rho / (2 c_q),
+    h = c_rho^2 / (4 c_q), k = r0^2 - c_rho / (2 c_q), so rho^2 = X + k >= 0 and
+    |c_rho + 2 c_q D| = 2 c_q |X|; then |X| (X + k) e^(-c_q X^2) <= 1 / (c_q e) + |k| /
+    sqrt(2 c_q e), rho e^(-c_q X^2) <= sqrt(max(k, 0)) + (4 c_q e)^(-1/4) and |z| e^(-c_z
+    z^2) <= 1 / sqrt(2 c_z e).
+    """
     th0, c_rho, r02, c_z = abs(sw[6]), sw[7], sw[8], sw[9]
-    return float(
-        1.0
-        + 2.0 * th0 * math.exp(c_rho * r02) * (1.0 / math.e + math.sqrt(c_z / c_rho) / (2 * math.e))
-    )
+    c_q = sw[10] if len(sw) > 10 else 0.0
+    if c_q <= 0:
+        return float(
+            1.0
+            + 2.0
+            * th0
+            * math.exp(c_rho * r02)
+            * (1.0 / math.e + math.sqrt(c_z / c_rho) / (2 * math.e))
+        )
+    h = c_rho * c_rho / (4.0 * c_q)
+    k = r02 - c_rho / (2.0 * c_q)
+    radial = 2.0 * c_q * (1.0 / (c_q * math.e) + abs(k) / math.sqrt(2.0 * c_q * math.e))
+    rho_max = math.sqrt(max(k, 0.0)) + (4.0 * c_q * math.e) ** -0.25
+    axial = (c_z / math.sqrt(2.0 * c_z * math.e) if c_z > 0 else 0.0) * rho_max
+    return float((1.0 + 2.0 * th0 * math.exp(h) * (radial + axial)) * (1.0 + 1e-12))
 
 
 def make_certificate(
     M: np.ndarray, Sw: np.ndarray, L: np.ndarray, seen: np.ndarray, rel_tol: float
 ) -> Certificate:
-    """The certificate of `y -> M y + b`, swirls Sw (n, 10), then steps with Lipschitz bounds
+    """The certificate of `y -> M y + b`, swirls Sw (n, 11), then steps with Lipschitz bounds
     L (S,)."""
     sv = np.linalg.svd(M, compute_uv=False)
     det = float(np.linalg.det(M))
     L = np.asarray(L, dtype=float)
-    sb = [swirl_gradient_bound(sw) for sw in np.asarray(Sw).reshape(-1, 10)]
+    sb = [swirl_gradient_bound(sw) for sw in as_swirls(Sw)]
     gsw = float(np.prod(sb)) if sb else 1.0
     return Certificate(
         affine_det=det,
@@ -160,12 +198,15 @@ def swirl_numpy(
     Y: np.ndarray, J: np.ndarray | None, sw: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """A swirl y -> o + R(theta, w) (y - o) of Y (N, 3) (and J (N, 3, 3) <- DS J), theta =
-    theta0 exp(-c_rho (rho^2 - r0^2) - c_z z^2) (z along w, rho from the axis)."""
+    theta0 exp(-c_rho D - c_q D^2 - c_z z^2), D = rho^2 - r0^2 (z along w, rho from the
+    axis)."""
     o, w, th0, c2s, r02, cz = sw[:3], sw[3:6], sw[6], sw[7], sw[8], sw[9]
+    cq = sw[10] if len(sw) > 10 else 0.0
     E = Y - o
     z = E @ w
     rho2 = np.einsum("nj,nj->n", E, E) - z * z
-    th = th0 * np.exp(-c2s * (rho2 - r02) - cz * z * z)
+    dl = rho2 - r02
+    th = th0 * np.exp(-c2s * dl - cq * dl * dl - cz * z * z)
     c, s = np.cos(th)[:, None], np.sin(th)[:, None]
     RE = c * E + s * _cross(w, E) + (1 - c) * (E @ w)[:, None] * w
     if J is not None:
@@ -175,7 +216,8 @@ def swirl_numpy(
             + (1 - c)[..., None] * np.outer(w, w)
         )
         U = _cross(w, RE)
-        grad = -2.0 * th[:, None] * (c2s * E + (cz - c2s) * z[:, None] * w)
+        ar = (c2s + 2.0 * cq * dl)[:, None]
+        grad = -2.0 * th[:, None] * (ar * E + (cz - ar) * z[:, None] * w)
         D = R + U[:, :, None] * grad[:, None, :]
         J = D @ J
     return o + RE, J
@@ -239,9 +281,7 @@ class CertifiedMap(Map):
         swirls: np.ndarray | None = None,
     ) -> None:
         super().__init__(method=method, src=src, dst=dst, report=report)
-        self.Sw = np.ascontiguousarray(
-            np.zeros((0, 10)) if swirls is None else swirls, dtype=float
-        ).reshape(-1, 10)
+        self.Sw = as_swirls(np.zeros((0, SWIRL_COLUMNS)) if swirls is None else swirls)
         self.M = np.ascontiguousarray(M, dtype=float).reshape(3, 3)
         self.b = np.ascontiguousarray(b, dtype=float).reshape(3)
         self.sigma = np.ascontiguousarray(sigma, dtype=float).reshape(-1)
@@ -438,7 +478,7 @@ class CertifiedMap(Map):
                 W=np.asarray(params["weights"], dtype=float),
                 sigma=np.asarray(params["sigma_m"], dtype=float),
                 orientation=params.get("orientation"),
-                swirls=np.asarray(params.get("swirls", []), dtype=float).reshape(-1, 10),
+                swirls=as_swirls(params.get("swirls", [])),
                 **envelope,
             )
         except (KeyError, TypeError, ValueError, np.linalg.LinAlgError) as exc:
@@ -490,6 +530,22 @@ def _similarity(P: np.ndarray, G: np.ndarray, scale: bool) -> tuple[np.ndarray, 
         s = 1.0
     M = s * R
     return M, mg - M @ mp
+
+
+#: the kernel widths `width="auto"` tries
+_AUTO_WIDTHS = (1.0, 0.5, 0.75, 1.5)
+
+
+def _trimmed_rigid(P: np.ndarray, G: np.ndarray, drop: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """The rigid fit of the keypoints without the `drop` worst-fitting ones (twice: fit all,
+    drop the worst, refit)."""
+    M, b = _similarity(P, G, scale=False)
+    keep = np.arange(P.shape[0])
+    for _ in range(2):
+        r = ((P @ M.T + b - G) ** 2).sum(1)
+        keep = np.sort(np.argsort(r)[: P.shape[0] - drop])
+        M, b = _similarity(P[keep], G[keep], scale=False)
+    return M, b
 
 
 def _least_squares_affine(P: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -635,29 +691,40 @@ def _build(
     )
 
 
+def _swirl_axes(
+    Q: np.ndarray, G: np.ndarray, i: int, j: int
+) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, np.ndarray] | None:
+    """The rotations about the midpoint o of keypoints i and j that turn their difference onto
+    their goals' difference, over the free turn psi about the difference (12 values):
+    (o (3,), unit difference (3,), half distance r0, unit axes (P, 3), angles (P,)), or None
+    when the keypoints coincide or no turn is needed."""
+    u = Q[i] - Q[j]
+    d = float(np.linalg.norm(u))
+    if d <= 0:
+        return None
+    uh = u / d
+    q_min = quat.from_rotvec(quat.rotation_between(u, G[i] - G[j]))
+    psi = np.linspace(0.0, 2 * np.pi, 12, endpoint=False)
+    rv = quat.to_rotvec(
+        quat.mul(np.broadcast_to(q_min, (12, 4)), quat.from_rotvec(psi[:, None] * uh))
+    )
+    ang = np.linalg.norm(rv, axis=1)
+    ok = ang > 1e-6
+    if not ok.any():
+        return None
+    rv, ang = rv[ok], ang[ok]
+    return 0.5 * (Q[i] + Q[j]), uh, 0.5 * d, rv / ang[:, None], ang
+
+
 def _best_swirl(Q: np.ndarray, G: np.ndarray, i: int, j: int) -> np.ndarray | None:
     """The swirl about the midpoint of keypoints i and j that aligns their difference with
     their goals' difference, choosing the remaining freedom (a turn psi about the difference
     itself: 12 values), the radial width (`_SWIRL_WIDTHS`) and the slab (`_SWIRL_SLABS`) to
     leave the keypoints as close to their goals as possible (least squares)."""
-    u = Q[i] - Q[j]
-    r0 = 0.5 * float(np.linalg.norm(u))
-    if r0 <= 0:
+    axes = _swirl_axes(Q, G, i, j)
+    if axes is None:
         return None
-    q_min = quat.from_rotvec(quat.rotation_between(u, G[i] - G[j]))
-    uh = u / (2 * r0)
-    o = 0.5 * (Q[i] + Q[j])
-    # every (psi, width) candidate at once: rotation vectors (12, 3) x widths (4,)
-    psi = np.linspace(0.0, 2 * np.pi, 12, endpoint=False)
-    rv = quat.to_rotvec(
-        quat.mul(np.broadcast_to(q_min, (12, 4)), quat.from_rotvec(psi[:, None] * uh))
-    )
-    th0 = np.linalg.norm(rv, axis=1)
-    ok = th0 > 1e-6
-    if not ok.any():
-        return None
-    rv, th0 = rv[ok], th0[ok]
-    w = rv / th0[:, None]  # (P, 3)
+    o, _, r0, w, th0 = axes
     c2s = 0.5 / (np.asarray(_SWIRL_WIDTHS) * r0) ** 2  # (Wd,)
     cz = c2s[:, None] * np.asarray(_SWIRL_SLABS)[None, :]  # (Wd, Z)
     E = Q - o  # (K, 3)
@@ -674,7 +741,97 @@ def _best_swirl(Q: np.ndarray, G: np.ndarray, i: int, j: int) -> np.ndarray | No
     RE = c * E + sn * wx + (1 - c) * z[..., None] * wv
     cost = ((G - o - RE) ** 2).sum((-1, -2))  # (P, Wd, Z)
     a, b, k = np.unravel_index(np.argmin(cost), cost.shape)
-    return np.concatenate([o, w[a], [th0[a], c2s[b], r0 * r0, cz[b, k]]])
+    return np.concatenate([o, w[a], [th0[a], c2s[b], r0 * r0, cz[b, k], 0.0]])
+
+
+#: ring swirls: radial and axial Gaussian widths tried, in units of the swirl's radius
+_RING_WIDTHS = (0.5, 0.7, 1.0)
+#: c_rho tried, in units of c_q r0^2 (0: a symmetric ring; 2: flat from the axis to the ring)
+_RING_LIFTS = (0.0, 2.0)
+
+
+def _swirl_bounds(th0, c_rho, r02, c_z, c_q):
+    """`swirl_gradient_bound` vectorised over arrays of ring parameters (c_q > 0)."""
+    h = c_rho * c_rho / (4.0 * c_q)
+    k = r02 - c_rho / (2.0 * c_q)
+    radial = 2.0 * c_q * (1.0 / (c_q * math.e) + np.abs(k) / np.sqrt(2.0 * c_q * math.e))
+    rho_max = np.sqrt(np.maximum(k, 0.0)) + (4.0 * c_q * math.e) ** -0.25
+    axial = c_z / np.sqrt(2.0 * c_z * math.e) * rho_max
+    return 1.0 + 2.0 * np.abs(th0) * np.exp(h) * (radial + axial)
+
+
+def _swirl_sampled(th0, c_rho, r02, c_z, c_q, r0):
+    """The largest ||J|| of swirls (arrays of parameters) sampled over the half-plane (rho, z)
+    around the ring of radius r0: J is a rotation times a shear of size s = rho |grad theta|,
+    so ||J|| = s / 2 + sqrt(1 + s^2 / 4). An estimate for ranking, not a bound."""
+    rho = (np.linspace(0.0, 3.0, 9) * r0)[:, None]
+    z = (np.linspace(0.0, 2.5, 7) * r0)[None, :]
+    th0, c_rho, r02, c_z, c_q = (
+        np.asarray(a, dtype=float)[..., None, None] for a in (th0, c_rho, r02, c_z, c_q)
+    )
+    dl = rho**2 - r02
+    th = np.abs(th0) * np.exp(-c_rho * dl - c_q * dl * dl - c_z * z**2)
+    ar = c_rho + 2.0 * c_q * dl
+    sh = (2.0 * th * rho * np.sqrt((ar * rho) ** 2 + (c_z * z) ** 2)).max((-1, -2))
+    return 0.5 * sh + np.sqrt(1.0 + 0.25 * sh * sh)
+
+
+def _frame_rest(Y: np.ndarray, G: np.ndarray) -> np.ndarray:
+    """max_kl |G_k - G_l| / |Y_k - Y_l| over the last two axes' keypoints (..., K, 3): the
+    Lipschitz lower bound of what the steps must still do."""
+    dy = np.sqrt(((Y[..., :, None, :] - Y[..., None, :, :]) ** 2).sum(-1))
+    dg = np.sqrt(((G[:, None, :] - G[None, :, :]) ** 2).sum(-1))
+    off = ~np.eye(G.shape[0], dtype=bool)
+    return (dg[off] / np.maximum(dy[..., off], 1e-12)).max(-1)
+
+
+def _ring_swirl(Q: np.ndarray, G: np.ndarray, i: int, j: int) -> np.ndarray | None:
+    """The ring swirl about the midpoint of keypoints i and j that turns their difference onto
+    their goals' difference: theta is largest on the circle through both keypoints (flat
+    there) and falls off in rho^2 and z (`swirl_numpy`, c_q > 0), so the keypoints turn
+    rigidly and the shear sits between them and their neighbours. Over the free turn psi about
+    the difference (12 values), the widths (`_RING_WIDTHS`) and the lift (`_RING_LIFTS`), the
+    candidate with the lowest predicted gradient is taken: its certified gradient bound times
+    the Lipschitz lower bound of what remains (the keypoints after the swirl to their goals).
+    """
+    axes = _swirl_axes(Q, G, i, j)
+    if axes is None:
+        return None
+    o, uh, r0, w, ang = axes
+    zi = r0 * (w @ uh)  # (P,) the keypoints' height along the axis (+-)
+    R2 = np.maximum(r0 * r0 - zi * zi, 1e-12 * r0 * r0)  # the ring's radius^2
+    wr = np.asarray(_RING_WIDTHS)
+    # Gaussian in rho of width s r0 about the ring: D ~ 2 r0 (rho - r0)
+    cq = 0.5 / (2.0 * r0 * wr * r0) ** 2  # (A,)
+    cz = 0.5 / (wr * r0) ** 2  # (B,)
+    lift = np.asarray(_RING_LIFTS)
+    P_, A_, B_, L_ = len(ang), len(wr), len(wr), len(lift)
+    c_q = np.broadcast_to(cq[None, :, None, None], (P_, A_, B_, L_))
+    c_z = np.broadcast_to(cz[None, None, :, None], (P_, A_, B_, L_))
+    r02 = np.broadcast_to(R2[:, None, None, None], (P_, A_, B_, L_))
+    c_rho = lift[None, None, None, :] * c_q * r02
+    th0 = ang[:, None, None, None] * np.exp(c_z * zi[:, None, None, None] ** 2)
+    E = Q - o  # (K, 3)
+    z = (E @ w.T).T  # (P, K)
+    rho2 = (E**2).sum(1)[None, :] - z**2
+    dl = rho2[:, None, None, None, :] - r02[..., None]
+    th = th0[..., None] * np.exp(
+        -c_rho[..., None] * dl
+        - c_q[..., None] * dl * dl
+        - c_z[..., None] * z[:, None, None, None, :] ** 2
+    )  # (P, A, B, L, K)
+    c, sn = np.cos(th)[..., None], np.sin(th)[..., None]
+    wx = _cross(w[:, None, :], E[None, :, :])[:, None, None, None]  # (P, 1, 1, 1, K, 3)
+    wv = w[:, None, None, None, None, :]
+    RE = c * E + sn * wx + (1 - c) * z[:, None, None, None, :, None] * wv
+    Y = o + RE  # (..., K, 3)
+    rest = _frame_rest(Y, G)  # (P, A, B, L)
+    gs = _swirl_sampled(th0, c_rho, r02, c_z, c_q, r0)
+    score = gs * rest
+    a, b_, k_, l_ = np.unravel_index(np.argmin(score), score.shape)
+    return np.concatenate(
+        [o, w[a], [th0[a, b_, k_, l_], c_rho[a, b_, k_, l_], R2[a], cz[k_], cq[b_]]]
+    )
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -690,7 +847,7 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _uncrossing_swirls(Q: np.ndarray, G: np.ndarray, max_swirls: int = 3) -> np.ndarray:
-    """Swirls (n, 10) that keep keypoints from (nearly) colliding on their way to the goals.
+    """Swirls (n, 11) that keep keypoints from (nearly) colliding on their way to the goals.
 
     The steps move every keypoint along the straight line to its goal; when two lines nearly
     meet at the same time (two keypoints swapped, or turned about each other), the map must
@@ -716,12 +873,13 @@ def _uncrossing_swirls(Q: np.ndarray, G: np.ndarray, max_swirls: int = 3) -> np.
         i, j = np.unravel_index(np.argmin(sev), sev.shape)
         if sev[i, j] >= _CROSSING:
             break
-        sw = _best_swirl(Q, G, i, j)
+        # K <= 4 (Simulation 2): the least-squares swirl, which the benchmarks favour there
+        sw = (_ring_swirl if Q.shape[0] >= 5 else _best_swirl)(Q, G, i, j)
         if sw is None:
             break
         Q = swirl_numpy(Q, None, sw)[0]
         out.append(sw)
-    return np.array(out).reshape(-1, 10)
+    return as_swirls(np.array(out))
 
 
 def _estimate_points(P: np.ndarray) -> np.ndarray:
@@ -807,7 +965,7 @@ def fit_cdiff(
     mu = validate.positive("mu", mu, upper=1.0)
     if isinstance(width, str):
         validate.choice("width", width, ("auto",))
-        widths = (1.0, 0.5, 0.75, 1.5)
+        widths = _AUTO_WIDTHS
     else:
         widths = (validate.positive("width", width),)
     affine = validate.choice("affine", affine, _AFFINES)
@@ -860,20 +1018,27 @@ def fit_cdiff(
         m = _build(P, G, st, rel_tol, blank, ori)
         return m, st, _gradient_estimate(m, X)
 
-    # rank the candidates with sampled step bounds (fast), then fit the best one certified
     if P.shape[0] < 3:
         widths = widths[:1]
     elif P.shape[0] > 10 and len(widths) > 1:
         # many keypoints: wide kernels are ill-conditioned and never won in the benchmarks
         widths = tuple(w for w in widths if w <= 1.0)
-    cands = []
+    if P.shape[0] >= 5 and affine == "auto":
+        # a trimmed rigid fit (without the two keypoints that fit worst, e.g. a swapped pair)
+        # lets the swirl undo the swap alone instead of a least-squares compromise
+        affines.append(("trimmed", _trimmed_rigid(P, G)))
+    # frames: the affine part, with or without the uncrossing swirls (the trimmed rigid fit only
+    # with them), each fitted with every width
+    frames = []
     for name, (M0, b0) in affines:
         Sw = _uncrossing_swirls(P @ M0.T + b0, G) if P.shape[0] >= 3 else None
-        for w in widths:
-            cands.append((name, (M0, b0, np.zeros((0, 10))), w))
-            if Sw is not None and Sw.shape[0]:
-                cands.append((name + "+swirl", (M0, b0, Sw), w))
+        if name != "trimmed":
+            frames.append((name, (M0, b0, np.zeros((0, SWIRL_COLUMNS)))))
+        if Sw is not None and Sw.shape[0]:
+            frames.append((name + "+swirl", (M0, b0, Sw)))
+    cands = [(name, Mb, w) for name, Mb in frames for w in widths]
 
+    # rank the candidates with sampled step bounds (fast), then fit the best one certified
     order = [0]
     if len(cands) > 1:
         ranked = []
@@ -981,7 +1146,7 @@ def _limited(P, G, limit, Mb, w, attempt):
     image of the keypoints to their goals (the affine part is scaled down if it alone is too
     steep; no swirl: the compromise stays close to the affine fit)."""
     M, b = Mb[0], Mb[1]
-    none = np.zeros((0, 10))
+    none = np.zeros((0, SWIRL_COLUMNS))
     smax = float(np.linalg.svd(M, compute_uv=False)[0])
     if smax > limit:
         c = P.mean(0)

@@ -143,7 +143,7 @@ def test_swapped_keypoints_get_an_uncrossing_swirl() -> None:
         assert m.report.error_max_m <= 1e-4
         q = mapping.quality(m, e.lo, e.hi, spacing=0.04)
         assert q.min_det > 0 and not q.folds
-        assert q.gradient_ratio < 8.0  # kswap median ~3.9 (see mapping/README.md)
+        assert q.gradient_ratio < 8.0  # kswap median ~3.1 (see mapping/README.md)
     # a pure swap of two keypoints among fixed ones needs the swirl
     src = np.array(
         [[0.2, 0.2, 0.2], [0.4, 0.2, 0.2], [0.3, 0.4, 0.2], [0.3, 0.3, 0.4], [0.5, 0.5, 0.5]]
@@ -396,3 +396,106 @@ def test_many_keypoint_protocols_are_seeded_and_registered() -> None:
         assert d.min() >= 0.04 and (e.src >= 0.1).all() and (e.src <= 0.6).all()
     ks = mk.kswap(seed=1, n=1)
     assert sorted(e.src.shape[0] for e in ks) == list(range(6, 13))
+
+
+def _ring_swirl_params(rng: np.random.Generator) -> np.ndarray:
+    """A random ring swirl (c_q > 0): o, unit w, theta0, c_rho >= 0, r0^2, c_z, c_q."""
+    w = rng.normal(size=3)
+    w /= np.linalg.norm(w)
+    r0 = rng.uniform(0.03, 0.2)
+    c_q = 0.5 / (2.0 * r0 * rng.uniform(0.3, 1.2) * r0) ** 2
+    return np.concatenate(
+        [
+            rng.uniform(0.2, 0.4, 3),
+            w,
+            [rng.uniform(-np.pi, np.pi), rng.choice([0.0, 2.0]) * c_q * r0 * r0, r0 * r0],
+            [0.5 / (rng.uniform(0.3, 1.2) * r0) ** 2, c_q],
+        ]
+    )
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_ring_swirl_is_volume_preserving_and_within_its_bound(seed: int) -> None:
+    from mapping.certified import swirl_gradient_bound, swirl_numpy
+
+    rng = np.random.default_rng(seed)
+    sw = _ring_swirl_params(rng)
+    r0 = float(np.sqrt(sw[8]))
+    X = sw[:3] + rng.normal(0.0, 1.5 * r0, (4000, 3))
+    Y, J = swirl_numpy(X, np.broadcast_to(np.eye(3), (X.shape[0], 3, 3)).copy(), sw)
+    np.testing.assert_allclose(np.linalg.det(J), 1.0, atol=1e-9)
+    assert np.linalg.norm(J, 2, axis=(1, 2)).max() <= swirl_gradient_bound(sw)
+    # the Jacobian is the derivative of the swirl
+    h = 1e-6
+    for a in range(3):
+        e = np.zeros(3)
+        e[a] = h
+        fd = (swirl_numpy(X + e, None, sw)[0] - swirl_numpy(X - e, None, sw)[0]) / (2 * h)
+        np.testing.assert_allclose(J[:, :, a], fd, atol=1e-5 * max(1.0, np.abs(J).max()))
+    # the compiled kernel agrees with the numpy reference; the inverse turns back
+    m = CertifiedMap(
+        method="cdiff",
+        src=X[:4],
+        dst=Y[:4],
+        report=mapping.FitReport("cdiff", 0.0, 0.0, (), 0, True, 0.0),
+        M=np.eye(3),
+        b=np.zeros(3),
+        C=np.zeros((0, 4, 3)),
+        W=np.zeros((0, 4, 3)),
+        sigma=np.zeros(0),
+        orientation=None,
+        swirls=sw[None],
+    )
+    np.testing.assert_allclose(m.position(X), Y, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(m.jacobian(X), J, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(m.inverse_position(Y[:200]), X[:200], atol=1e-9)
+
+
+def test_ring_swirl_turns_the_pair_onto_its_goals() -> None:
+    from mapping.certified import _ring_swirl, swirl_numpy
+
+    rng = np.random.default_rng(11)
+    Q = rng.uniform(0.1, 0.6, (7, 3))
+    G = Q.copy()
+    G[[1, 4]] = G[[4, 1]]
+    sw = _ring_swirl(Q, G, 1, 4)
+    assert sw is not None and sw[10] > 0
+    Y = swirl_numpy(Q, None, sw)[0]
+    # the pair's difference is turned exactly onto its goals' difference
+    np.testing.assert_allclose(Y[1] - Y[4], G[1] - G[4], atol=1e-9)
+
+
+def test_old_ten_column_swirls_load_with_their_profile() -> None:
+    from mapping.certified import as_swirls, swirl_gradient_bound
+
+    rng = np.random.default_rng(5)
+    src = np.array(
+        [[0.2, 0.2, 0.2], [0.4, 0.2, 0.2], [0.3, 0.4, 0.2], [0.3, 0.3, 0.4], [0.5, 0.5, 0.5]]
+    )
+    dst = src.copy()
+    dst[[0, 1]] = dst[[1, 0]]
+    m = fit_cdiff(src + rng.normal(0, 1e-3, src.shape), dst)
+    d = m.to_dict()
+    old = as_swirls(d["params"]["swirls"]).copy()
+    old[:, 10] = 0.0  # an axis-Gaussian swirl, as saved before the c_q column
+    d["params"]["swirls"] = old[:, :10].tolist()
+    d["params"]["certificate"]["swirl_gradient_bounds"] = [swirl_gradient_bound(s) for s in old]
+    r = mapping.from_dict(json.loads(json.dumps(d)))
+    assert r.Sw.shape[1] == 11 and (r.Sw[:, 10] == 0).all()
+    X = _grid(src.min(0) - 0.1, src.max(0) + 0.1, 6)
+    Y, J = r.reference(X)
+    np.testing.assert_allclose(r.position(X), Y, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(r.jacobian(X), J, rtol=0, atol=1e-12)
+
+
+def test_trimmed_rigid_ignores_a_swapped_pair() -> None:
+    from mapping.certified import _trimmed_rigid
+
+    rng = np.random.default_rng(2)
+    src = rng.uniform(0.1, 0.6, (8, 3))
+    R = quat.rotvec_matrix(np.array([0.1, -0.2, 0.3]))
+    dst = src @ R.T + 0.05
+    dst[[2, 6]] = dst[[6, 2]]
+    M, b = _trimmed_rigid(src, dst)
+    np.testing.assert_allclose(M, R, atol=1e-9)
+    np.testing.assert_allclose(b, 0.05, atol=1e-9)
