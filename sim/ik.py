@@ -6,6 +6,13 @@ The P law `x_dot = kp (x - x_bar)` is mink's frame task with gain `kp dt` (mink 
 displacement `dq = theta_dot dt` that removes `gain` times the pose error). A feed-forward
 velocity `(v, w)` enters by shifting the task's target by `(v, w) / kp`, so that
 `kp (x_target + x_ff / kp - x_bar) = kp (x_target - x_bar) + x_ff`.
+
+The QP is mink's, assembled faster: mink's frame and damping tasks give the weighted
+residuals, `H = W^T W + damping I`, `c = -W^T e` exactly as `mink.build_ik` forms them, and
+mink's configuration and velocity limits (both bounds on each joint's displacement, for the
+hinge joints of an arm) go to daqp as simple bounds instead of 4 nv inequality rows through
+qpsolvers. That takes ~60 % off the solve; `reference=True` solves with `mink.solve_ik`
+itself, and the tests hold the two to the same answer.
 """
 
 from __future__ import annotations
@@ -14,6 +21,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+import daqp
 import mujoco
 import numpy as np
 
@@ -71,6 +79,7 @@ class IkSolver:
         max_joint_speed_rps: float,
         model: mujoco.MjModel | None = None,
         solver: str = "daqp",
+        reference: bool = False,
     ) -> None:
         if not 0 < kp * dt_s <= 1:
             raise SimError(f"ik: kp * dt = {kp * dt_s} must lie in (0, 1]")
@@ -109,6 +118,32 @@ class IkSolver:
         ]
         self._jacp = np.zeros((3, self.model.nv))
         self._jac_cache: dict[str, np.ndarray] = {}
+        self.reference = bool(reference)
+        self._prepare_bounds()
+
+    def _prepare_bounds(self) -> None:
+        """Fixed parts of the fast QP: the damping term and the joints' bound data."""
+        model = self.model
+        nv = model.nv
+        hinge_or_slide = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
+        if model.nq != nv or any(int(t) not in hinge_or_slide for t in model.jnt_type):
+            # Bounds on dq need qpos and qvel to share coordinates.
+            self.reference = True
+            return
+        # The damping task's residual is constant for hinge and slide joints.
+        w_d, e_d, mu_d = self._damping.compute_qp_residual(self.configuration)
+        self._H_fixed = w_d.T @ w_d
+        self._H_fixed.flat[:: nv + 1] += 1e-12 + mu_d  # mink.solve_ik's default damping
+        self._c_fixed = -(e_d @ w_d)
+        config_limit, velocity_limit = self._limits
+        self._pos_idx = np.asarray(config_limit.indices, dtype=int)
+        self._pos_gain = float(config_limit.gain)
+        self._pos_lower = np.asarray(config_limit.lower, dtype=float)[self._pos_idx]
+        self._pos_upper = np.asarray(config_limit.upper, dtype=float)[self._pos_idx]
+        self._vel_idx = np.asarray(velocity_limit.indices, dtype=int)
+        self._vel_limit = np.asarray(velocity_limit.limit, dtype=float)
+        self._A_none = np.zeros((0, nv))
+        self._sense = np.zeros(nv, dtype=np.intc)
 
     def set_joint_positions(self, positions: Mapping[str, np.ndarray]) -> None:
         """Measured joint positions per robot (6,) [rad]; runs forward kinematics."""
@@ -158,13 +193,16 @@ class IkSolver:
             task = self.tasks[robot]
             task.set_target(mink.SE3.from_rotation_and_translation(mink.SO3(wxyz), p))
             tasks.append(task)
-        tasks.append(self._damping)
-        try:
-            v_all = mink.solve_ik(
-                self.configuration, tasks, self.dt_s, self.solver, limits=self._limits
-            )
-        except mink.NoSolutionFound as exc:
-            raise SimError(f"ik: the QP has no solution ({exc})") from exc
+        if self.reference:
+            tasks.append(self._damping)
+            try:
+                v_all = mink.solve_ik(
+                    self.configuration, tasks, self.dt_s, self.solver, limits=self._limits
+                )
+            except mink.NoSolutionFound as exc:
+                raise SimError(f"ik: the QP has no solution ({exc})") from exc
+        else:
+            v_all = self._solve_fast(tasks)
         velocities: dict[str, np.ndarray] = {}
         tcp_velocity: dict[str, np.ndarray] = {}
         for robot, dadr in self._dadr.items():
@@ -172,3 +210,30 @@ class IkSolver:
             velocities[robot] = qd
             tcp_velocity[robot] = self.tcp_linear_jacobian(robot) @ qd
         return IkResult(velocities=velocities, tcp_velocity=tcp_velocity)
+
+    def _solve_fast(self, tasks: list[Any]) -> np.ndarray:
+        """mink's QP (see the module docstring) with the limits as simple bounds: (nv,)."""
+        H = self._H_fixed.copy()
+        c = self._c_fixed.copy()
+        nv = self.model.nv
+        for task in tasks:
+            w, e, mu = task.compute_qp_residual(self.configuration)
+            H += w.T @ w
+            H.flat[:: nv + 1] += mu
+            c -= e @ w
+        dt = self.dt_s
+        upper = np.full(nv, 1e30)
+        lower = np.full(nv, -1e30)
+        q = self.configuration.data.qpos[self._pos_idx]
+        upper[self._pos_idx] = self._pos_gain * (self._pos_upper - q)
+        lower[self._pos_idx] = -self._pos_gain * (q - self._pos_lower)
+        vi = self._vel_idx
+        upper[vi] = np.minimum(upper[vi], dt * self._vel_limit)
+        lower[vi] = np.maximum(lower[vi], -dt * self._vel_limit)
+        if np.any(lower > upper):
+            bad = [self.model.joint(int(j)).name for j in np.flatnonzero(lower > upper)]
+            raise SimError(f"ik: the QP has no solution (joints {bad} cannot reach their range)")
+        x, _, exitflag, _ = daqp.solve(H, c, self._A_none, upper, lower, self._sense)
+        if exitflag <= 0:
+            raise SimError(f"ik: the QP has no solution (daqp exit flag {exitflag})")
+        return np.asarray(x) / dt

@@ -42,6 +42,7 @@ from sim.ik import IkSolver
 from sim.loop_config import LoopConfig
 from sim.poses import (
     mat_to_wxyz,
+    norm3,
     quat_conj_wxyz,
     quat_log_wxyz,
     quat_mul_wxyz,
@@ -251,7 +252,7 @@ class ControlLoop:
                 w = quat_log_wxyz(quat_mul_wxyz(q, quat_conj_wxyz(self._ref_q))) / interval
                 # A feed-forward is a hint, never a reason to move fast: bound it.
                 cap = 4.0 * self.config.max_speed_mps
-                n = float(np.linalg.norm(v))
+                n = norm3(v)
                 self._target_v_raw = v if n <= cap else v * (cap / n)
                 self._target_w_raw = w
                 self._target_interval_s = interval
@@ -603,8 +604,8 @@ class ControlLoop:
                 self._publish(wall_s, states, actual, {}, 1.0, None, listeners)
                 self._advance(dt)
                 return
-            speeds = {r: float(np.linalg.norm(v)) for r, v in result.tcp_velocity.items()}
-            joint = {r: float(np.max(np.abs(v))) for r, v in result.velocities.items()}
+            speeds = {r: norm3(v) for r, v in result.tcp_velocity.items()}
+            joint = {r: float(np.abs(v).max()) for r, v in result.velocities.items()}
             scale, limited_by = self._limiter.update(speeds, joint, dt)
             commands = {r: v * scale for r, v in result.velocities.items()}
         else:
@@ -753,12 +754,12 @@ class ControlLoop:
             commanded = 0.0
             if st is not None and act is not None:
                 J = self._ik.tcp_linear_jacobian(robot)
-                speed = float(np.linalg.norm(J @ st.velocities))
+                speed = norm3(J @ st.velocities)
                 if commands is not None and robot in commands:
-                    commanded = float(np.linalg.norm(J @ commands[robot]))
+                    commanded = norm3(J @ commands[robot])
             err = None
             if target is not None and act is not None:
-                err = float(np.linalg.norm(target[0] - act[0]))
+                err = norm3(target[0] - act[0])
             robots[robot] = RobotSnapshot(
                 role=arm.role,
                 map_id=arm.map_id,
@@ -818,6 +819,6 @@ def _apply_map(map: Any, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.n
     tp = np.asarray(tp, dtype=float).reshape(3)
     tq = np.asarray(tq, dtype=float).reshape(4)
     J = np.asarray(map.jacobian(p), dtype=float).reshape(3, 3)
-    if not (np.all(np.isfinite(tp)) and np.all(np.isfinite(tq)) and np.all(np.isfinite(J))):
+    if not (np.isfinite(tp).all() and np.isfinite(tq).all() and np.isfinite(J).all()):
         raise TargetError("map: returned a non-finite pose or Jacobian")
-    return tp, tq / np.linalg.norm(tq), J
+    return tp, tq / norm3(tq), J

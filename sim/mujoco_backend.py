@@ -81,7 +81,7 @@ class MujocoBackend:
             velocities=qd,
             stamp_s=time.monotonic(),
             seq=seq,
-            gripper=float(np.clip(grip, 0.0, 1.0)),
+            gripper=min(1.0, max(0.0, grip)),
         )
 
     def send_joint_velocities(self, robot: str, velocities: np.ndarray) -> None:
@@ -90,7 +90,7 @@ class MujocoBackend:
         n = len(self._qadr[robot])
         if v.shape != (n,):
             raise BackendError(f"velocities: robot {robot} takes ({n},), got shape {v.shape}")
-        if not np.all(np.isfinite(v)):
+        if not np.isfinite(v).all():
             raise BackendError(f"velocities: robot {robot} got a non-finite command {v}")
         with self._lock:
             if self._closed:

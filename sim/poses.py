@@ -2,22 +2,26 @@
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 
 
 def quat_mul_wxyz(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product a * b of (4,) wxyz quaternions."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ]
+    # MuJoCo's product: a third of the cost of numpy scalar arithmetic, and this runs several
+    # times per control tick.
+    out = np.empty(4)
+    mujoco.mju_mulQuat(
+        out, np.ascontiguousarray(a, dtype=float), np.ascontiguousarray(b, dtype=float)
     )
+    return out
+
+
+def norm3(v: np.ndarray) -> float:
+    """Euclidean norm of a small vector (cheaper than np.linalg.norm per call)."""
+    return math.sqrt(float(np.dot(v, v)))
 
 
 def quat_conj_wxyz(q: np.ndarray) -> np.ndarray:
@@ -26,7 +30,7 @@ def quat_conj_wxyz(q: np.ndarray) -> np.ndarray:
 
 def quat_exp_wxyz(w: np.ndarray) -> np.ndarray:
     """Unit quaternion of the rotation vector w (3,) [rad]."""
-    angle = float(np.linalg.norm(w))
+    angle = norm3(w)
     if angle < 1e-12:
         return np.array([1.0, 0.5 * w[0], 0.5 * w[1], 0.5 * w[2]]) / np.sqrt(
             1.0 + 0.25 * angle * angle
@@ -38,7 +42,7 @@ def quat_exp_wxyz(w: np.ndarray) -> np.ndarray:
 def quat_log_wxyz(q: np.ndarray) -> np.ndarray:
     """Rotation vector (3,) [rad] of the unit quaternion q (shortest way round)."""
     q = q if q[0] >= 0 else -q
-    s = float(np.linalg.norm(q[1:]))
+    s = norm3(q[1:])
     if s < 1e-12:
         return 2.0 * q[1:]
     return 2.0 * np.arctan2(s, q[0]) * q[1:] / s
@@ -54,12 +58,11 @@ def slerp_wxyz(a: np.ndarray, b: np.ndarray, t: float) -> np.ndarray:
     b = b if float(np.dot(a, b)) >= 0 else -b
     delta = quat_log_wxyz(quat_mul_wxyz(b, quat_conj_wxyz(a)))
     out = quat_mul_wxyz(quat_exp_wxyz(t * delta), a)
-    return out / np.linalg.norm(out)
+    return out / norm3(out)
 
 
 def normalize_wxyz(q: np.ndarray) -> np.ndarray:
-    n = float(np.linalg.norm(q))
-    return q / n
+    return q / norm3(q)
 
 
 def mat_to_wxyz(R: np.ndarray) -> np.ndarray:

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim.errors import TargetError
+from sim.poses import norm3
 
 # Flange of the UR sits this far behind the tcp along the tool axis [m] (gripper length).
 FLANGE_BEHIND_TCP_M = 0.15
@@ -25,11 +26,11 @@ def check_pose(position: object, wxyz: object) -> tuple[np.ndarray, np.ndarray]:
         raise TargetError(f"position: must have shape (3,), got {p.shape}")
     if q.shape != (4,):
         raise TargetError(f"wxyz: must have shape (4,), got {q.shape}")
-    if not np.all(np.isfinite(p)):
+    if not np.isfinite(p).all():
         raise TargetError(f"position: must be finite, got {p.tolist()}")
-    if not np.all(np.isfinite(q)):
+    if not np.isfinite(q).all():
         raise TargetError(f"wxyz: must be finite, got {q.tolist()}")
-    norm = float(np.linalg.norm(q))
+    norm = norm3(q)
     if abs(norm - 1.0) > 1e-3:
         raise TargetError(f"wxyz: must be a unit quaternion, its norm is {norm:.6g}")
     return p.copy(), q / norm
@@ -52,12 +53,12 @@ class Workspace:
 
     def violation(self, p: np.ndarray, wxyz: np.ndarray) -> str | None:
         """Why the pose is not allowed, or None."""
-        if np.any(p < self.lo) or np.any(p > self.hi):
+        if (p < self.lo).any() or (p > self.hi).any():
             return (
                 f"position {np.round(p, 4).tolist()} is outside the workspace box "
                 f"{self.lo.tolist()}..{self.hi.tolist()} m"
             )
-        d = float(np.linalg.norm(self.flange(p, wxyz) - self.shoulder))
+        d = norm3(self.flange(p, wxyz) - self.shoulder)
         if d > self.reach_m:
             return (
                 f"position {np.round(p, 4).tolist()} is out of reach ({d:.3f} m > {self.reach_m} m)"
@@ -70,7 +71,7 @@ class Workspace:
         flange = self.flange(out, wxyz)
         offset = out - flange
         d = flange - self.shoulder
-        n = float(np.linalg.norm(d))
+        n = norm3(d)
         if n > self.reach_m:
             out = self.shoulder + d * (self.reach_m * (1 - 1e-9) / n) + offset
             out = np.clip(out, self.lo, self.hi)
