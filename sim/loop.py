@@ -25,6 +25,7 @@ velocity estimates and the twin's physics stay in step with the world even when 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import sys
 import threading
@@ -62,6 +63,8 @@ from sim.snapshot import LoopSnapshot, RobotSnapshot, frozen_array
 
 # Longest time one late tick may advance the loop's clock and the twin [s].
 MAX_CATCH_UP_S = 0.05
+# prctl option of linux/prctl.h
+_PR_SET_TIMERSLACK = 29
 
 
 @dataclass
@@ -458,8 +461,17 @@ class ControlLoop:
         except (PermissionError, OSError, AttributeError):
             self.priority_raised = False
 
+    @staticmethod
+    def _tighten_timer_slack() -> None:
+        # Linux lets a sleeping thread wake up to 50 us late by default (timer slack); this
+        # thread's sleeps end at its deadlines. Per thread; harmless where unavailable.
+        if sys.platform.startswith("linux"):
+            with contextlib.suppress(OSError, AttributeError):
+                ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0)
+
     def _run(self) -> None:
         self._raise_priority()
+        self._tighten_timer_slack()
         period = self.dt_s
         next_t = time.perf_counter()
         prev_start: float | None = None

@@ -8,10 +8,14 @@ controller timeout does this.
 
 Ticks: a tick applies the latest commands, steps the twin and publishes every arm's state.
 A tick runs as soon as every commanded arm (one with a command in the last
-`command_timeout_s`) has a new command, but never sooner than `0.9 / rate_hz` after the
-previous tick, and otherwise every `1 / rate_hz`; the twin is stepped so its time follows the
-wall clock. With `fixed_rate=True` it ticks every `1 / rate_hz` only, like a ros2_control loop,
-which adds up to one period to a command's round trip.
+`command_timeout_s`) has a new command, but never sooner than half a period after the
+previous tick, and otherwise every `1 / rate_hz`; the twin is stepped in whole MuJoCo steps
+so that its time follows the wall clock (at least one step a tick: it runs ahead only while
+commands come faster than the rate). The command that completes the set runs the tick at once
+in Zenoh's callback: handing it to the tick thread cost ~0.2 ms typical and over 1 ms at p99
+on a 2-core machine. The tick thread keeps the clock ticks and the early ones. With
+`fixed_rate=True` it ticks every `1 / rate_hz` only, like a ros2_control loop, which adds up
+to one period to a command's round trip.
 
 Attachments (`sim.zenoh_backend.STAMP_FORMAT`): each state carries its own sequence number
 and the sequence number of the last command applied to that arm. `stats_key` answers Zenoh
@@ -138,6 +142,16 @@ class RobotSim:
         self._seq = 0
         self._ticks = 0
         self._pending: set[str] = set()
+        # One ticker at a time (the tick thread or a command callback), with its schedule.
+        self._tick_lock = threading.Lock()
+        self._period = 1.0 / config.rate_hz
+        model = getattr(backend, "model", None)
+        self._timestep = float(model.opt.timestep) if model is not None else self._period
+        self._t0 = time.monotonic()
+        self._last = self._t0
+        self._deadline = self._t0 + self._period
+        self._steps_done = 0
+        self._running_ticks = False
         self.error: str | None = None
         self._session = open_session(zc)
         self.stats_key = ros_key(STATS_TOPIC, zc.namespace_prefix)
@@ -182,6 +196,9 @@ class RobotSim:
         self._wake.set()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=2.0)
+        # A command callback checks _stop under this lock: none ticks after we pass it.
+        with self._tick_lock:
+            self._running_ticks = False
         with self._lock:
             if self._session is None:
                 return
@@ -197,49 +214,89 @@ class RobotSim:
 
     def run(self, duration_s: float | None = None) -> None:
         """Tick until `stop()` (or for duration_s [s])."""
-        period = 1.0 / self.config.rate_hz
-        min_gap = 0.9 * period
-        model = getattr(self.backend, "model", None)
-        timestep = float(model.opt.timestep) if model is not None else period
-        t0 = time.monotonic()
-        end = float("inf") if duration_s is None else t0 + duration_s
-        last = t0
-        deadline = t0 + period
-        steps_done = 0
-        while not self._stop.is_set():
-            now = time.monotonic()
-            if now >= end:
-                break
-            woken = False
-            if now < deadline:
-                if self.config.fixed_rate:
-                    time.sleep(deadline - now)
-                else:
-                    woken = self._wake.wait(deadline - now)
-                if self._stop.is_set():
-                    break
+        period = self._period
+        with self._tick_lock:
+            self._t0 = self._last = time.monotonic()
+            self._deadline = self._t0 + period
+            self._steps_done = 0
+            self._running_ticks = True
+        end = float("inf") if duration_s is None else self._t0 + duration_s
+        try:
+            while not self._stop.is_set() and self.error is None:
                 now = time.monotonic()
-                if woken and now - last < min_gap:
-                    time.sleep(min_gap - (now - last))
+                if now >= end:
+                    break
+                with self._tick_lock:
+                    deadline, last = self._deadline, self._last
+                woken = False
+                if now < deadline:
+                    if self.config.fixed_rate:
+                        time.sleep(deadline - now)
+                    else:
+                        woken = self._wake.wait(deadline - now)
+                    if self._stop.is_set():
+                        break
                     now = time.monotonic()
-            with self._lock:
-                self._wake.clear()
-                self._pending.clear()
-            last = now
-            # Clock ticks keep their schedule (the rate holds on average despite late
-            # wake-ups); a command tick starts a new period; after a stall of more than
-            # _CATCH_UP_PERIODS the schedule restarts instead of bursting.
-            late = now - deadline > _CATCH_UP_PERIODS * period
-            deadline = now + period if woken or late else deadline + period
-            # Step whole MuJoCo steps so the twin's clock follows the wall clock.
-            owed = round((now - t0) / timestep) - steps_done
-            n = max(1, owed)
-            try:
-                self._tick(n * timestep, now)
-            except Exception as exc:  # a broken twin or session: stop publishing, visibly
-                self.error = f"robot-sim: tick failed: {type(exc).__name__}: {exc}"
-                break
-            steps_done += n
+                    if woken:
+                        with self._tick_lock:
+                            wait = self._early_by(now)
+                        if wait > 0:
+                            time.sleep(wait)
+                            now = time.monotonic()
+                with self._tick_lock:
+                    if self._last != last:
+                        continue  # a command callback ticked meanwhile: a new schedule
+                    self._tick_scheduled(now, woken)
+        finally:
+            with self._tick_lock:
+                self._running_ticks = False
+
+    def _tick_scheduled(self, now: float, on_command: bool) -> None:
+        """One tick at `now` and the next deadline (`_tick_lock` held)."""
+        period = self._period
+        with self._lock:
+            self._wake.clear()
+            self._pending.clear()
+        # Clock ticks keep their schedule (the rate holds on average despite late wake-ups); a
+        # command tick starts a new period; after a stall of more than _CATCH_UP_PERIODS the
+        # schedule restarts instead of bursting.
+        late = now - self._deadline > _CATCH_UP_PERIODS * period
+        self._deadline = now + period if on_command or late else self._deadline + period
+        self._last = now
+        # Step whole MuJoCo steps so the twin's clock follows the wall clock.
+        owed = round((now - self._t0) / self._timestep) - self._steps_done
+        n = max(1, owed)
+        try:
+            self._tick(n * self._timestep, now)
+        except Exception as exc:  # a broken twin or session: stop publishing, visibly
+            self.error = f"robot-sim: tick failed: {type(exc).__name__}: {exc}"
+            self._wake.set()
+        self._steps_done += n
+
+    def _early_by(self, now: float) -> float:
+        """How long a command tick at `now` must wait [s] (`_tick_lock` held): half a period
+        after the last tick. A command right after a late tick is not held back; commands
+        faster than the rate (a burst) cannot drive the twin at more than twice its rate."""
+        return max(self._last + 0.5 * self._period - now, 0.0)
+
+    def _tick_on_command(self) -> None:
+        """Called (not holding `_lock`) when every commanded arm has a new command."""
+        now = time.monotonic()
+        if self.config.fixed_rate or not self._tick_lock.acquire(blocking=False):
+            self._wake.set()  # the tick thread is busy ticking (or owns the schedule)
+            return
+        try:
+            if (
+                not self._running_ticks
+                or self._stop.is_set()
+                or self.error is not None
+                or self._early_by(now) > 0
+            ):
+                self._wake.set()  # too early: the tick thread waits out the gap
+                return
+            self._tick_scheduled(now, True)
+        finally:
+            self._tick_lock.release()
 
     # --- ticks --------------------------------------------------------------------------------
 
@@ -300,8 +357,7 @@ class RobotSim:
         with self._lock:
             commanded = {a.robot for a in self._arms.values() if now - a.command_t <= timeout}
             self._pending.add(arm.robot)
-            if self._pending >= commanded:
-                self._wake.set()
+            complete = self._pending >= commanded
             if seq > 0:
                 if arm.command_seq > 0 and seq > arm.command_seq + 1:
                     arm.lost += seq - arm.command_seq - 1
@@ -309,6 +365,8 @@ class RobotSim:
             arm.command = v
             arm.command_t = now
             arm.received += 1
+        if complete:
+            self._tick_on_command()
 
     def _on_gripper(self, arm: _Arm, sample: Any) -> None:
         try:

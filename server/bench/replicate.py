@@ -8,13 +8,18 @@ while moving with and without the velocity feed-forward, and the loop's timing.
 
 The run with feed-forward goes in real time on the loop's own thread (that is what the timing
 numbers measure); the comparison run without feed-forward is stepped faster than real time.
+After the runs, `machine_floor` measures in the same run what the machine's scheduling alone
+costs: the deadline-miss rate of a thread that only busy-waits the loops' median tick time on
+the same schedule.
 `--fast` steps both (timing then shows compute only: no rate, no deadlines).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,6 +53,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--fast", action="store_true", help="step every run faster than real time (no timing)"
+    )
+    parser.add_argument(
+        "--floor-s",
+        type=float,
+        default=10.0,
+        help="seconds of the machine-floor baseline after the runs (0: skip)",
     )
 
 
@@ -258,6 +269,55 @@ def _trial(
     return out
 
 
+def machine_floor(work_s: float, rate_hz: float, duration_s: float) -> dict[str, Any]:
+    """The deadline-miss rate of a thread that only busy-waits `work_s` per period on the loop's
+    schedule (same priority, sleep and skip rules): what this machine's scheduling alone costs
+    a loop whose ticks take that long, measured in the same run."""
+    import threading
+
+    from sim.loop import ControlLoop
+    from sim.loop_config import LoopConfig
+
+    nice = LoopConfig().thread_nice
+    period = 1.0 / rate_hz
+    out: dict[str, Any] = {}
+
+    def run() -> None:
+        if nice is not None:
+            with contextlib.suppress(OSError):
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+        ControlLoop._tighten_timer_slack()
+        next_t = time.perf_counter()
+        end = next_t + duration_s
+        ticks = misses = 0
+        while next_t < end:
+            next_t += period
+            start = time.perf_counter()
+            while time.perf_counter() - start < work_s:
+                pass
+            now = time.perf_counter()
+            ticks += 1
+            misses += now > next_t
+            if now > next_t + period:
+                next_t = now
+                continue
+            if next_t > now:
+                time.sleep(next_t - now)
+        out.update(ticks=ticks, deadline_misses=misses)
+
+    thread = threading.Thread(target=run, name="replica-bench-floor")
+    thread.start()
+    thread.join()
+    ticks = max(out.get("ticks", 0), 1)
+    return {
+        "work_ms": work_s * 1e3,
+        "duration_s": duration_s,
+        "ticks": out.get("ticks", 0),
+        "deadline_misses": out.get("deadline_misses", 0),
+        "deadline_miss_rate": out.get("deadline_misses", 0) / ticks,
+    }
+
+
 def _figure(path: Path, results: dict[str, dict[str, Any]], records: dict[str, Any]) -> None:
     import matplotlib
 
@@ -322,6 +382,8 @@ def run(args: argparse.Namespace) -> int:
         value = getattr(args, name)
         if not np.isfinite(value) or value <= 0:
             raise ServerError(f"--{name.replace('_', '-')}: must be a positive number")
+    if not np.isfinite(args.floor_s) or not 0 <= args.floor_s <= 600:
+        raise ServerError("--floor-s: must be a number of seconds in [0, 600]")
     cell = paper_cell()
     models = (build_model(cell), build_ik_model(cell))
     src = cell.primary.keypoint_array(("red", "blue", "green", "yellow"))
@@ -399,6 +461,14 @@ def run(args: argparse.Namespace) -> int:
         "miss rate",
     ]
     print(format_table(headers, rows, title="Experiment 1 replayed in the twin"))
+    floor = None
+    if not args.fast and args.floor_s > 0 and results:
+        work_s = float(np.median([r["tick_p50_ms"] for r in results.values()])) * 1e-3
+        floor = machine_floor(work_s, args.rate_hz, args.floor_s)
+        print(
+            f"machine floor: a thread busy {floor['work_ms']:.2f} ms per {1e3 / args.rate_hz:.1f}"
+            f" ms tick misses {floor['deadline_miss_rate']:.4f} of {floor['ticks']} deadlines"
+        )
     doc = {
         "mode": "fast" if args.fast else "realtime",
         "sequence": list(sequence),
@@ -406,6 +476,7 @@ def run(args: argparse.Namespace) -> int:
         "dwell_s": args.dwell_s,
         "rate_hz": args.rate_hz,
         "methods": results,
+        "machine_floor": floor,
     }
     write_json(args.json, "replicate", doc)
     if args.png is not None:

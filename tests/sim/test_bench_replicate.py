@@ -48,8 +48,27 @@ def test_replicate_bench_refuses_unknown_methods(capsys):
 @pytest.mark.slow
 def test_replicate_bench_in_real_time(tmp_path):
     out = tmp_path / "r.json"
-    assert main(["bench", "replicate", "--methods", "tadiff", "--json", str(out)]) == 0
-    r = json.loads(out.read_text())["methods"]["tadiff"]
+    args = ["bench", "replicate", "--methods", "tadiff", "--floor-s", "1", "--json", str(out)]
+    assert main(args) == 0
+    doc = json.loads(out.read_text())
+    assert doc["machine_floor"]["ticks"] > 250
+    r = doc["methods"]["tadiff"]
     # Timing targets are the benchmark's to report; here: it ran and settled in real time.
     assert r["loop_rate_hz"] > 100
     assert max(r["settled_tracking_error_mm"]) < 2.0
+
+
+def test_machine_floor_runs_the_loops_schedule():
+    from server.bench.replicate import machine_floor
+
+    floor = machine_floor(0.0003, 500.0, 0.4)
+    # 0.4 s at 500 Hz: ~200 periods (skipped slots after a stall make it fewer, never more).
+    assert 100 <= floor["ticks"] <= 201
+    assert 0 <= floor["deadline_misses"] <= floor["ticks"]
+    assert floor["deadline_miss_rate"] == floor["deadline_misses"] / floor["ticks"]
+    assert floor["work_ms"] == pytest.approx(0.3)
+
+
+def test_replicate_bench_refuses_a_bad_floor_duration(capsys):
+    assert main(["bench", "replicate", "--floor-s", "-1"]) == 2
+    assert "--floor-s" in capsys.readouterr().err

@@ -191,6 +191,12 @@ def test_control_loop_follows_over_zenoh_and_stops_when_robot_sim_dies(procs, ce
         snap = loop.snapshot()
         assert "joint states stale" in snap.fault and "_arm" in snap.fault
         assert not snap.engaged
+        # The loop faults on the first arm whose states go stale; the other arm's last state
+        # may be a tick younger, and it gets the loop's zero commands until it goes stale too.
+        t_all = time.monotonic()
+        while any(h.fault is None for h in backend.health().robots):
+            time.sleep(0.002)
+            assert time.monotonic() - t_all < 0.2, backend.health()
         sent = [h.commands_sent for h in backend.health().robots]
         time.sleep(0.2)
         assert [h.commands_sent for h in backend.health().robots] == sent  # commanding stopped
