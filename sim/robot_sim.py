@@ -8,14 +8,15 @@ controller timeout does this.
 
 Ticks: a tick applies the latest commands, steps the twin and publishes every arm's state.
 A tick runs as soon as every commanded arm (one with a command in the last
-`command_timeout_s`) has a new command, but never sooner than half a period after the
-previous tick, and otherwise every `1 / rate_hz`; the twin is stepped in whole MuJoCo steps
-so that its time follows the wall clock (at least one step a tick: it runs ahead only while
-commands come faster than the rate). The command that completes the set runs the tick at once
-in Zenoh's callback: handing it to the tick thread cost ~0.2 ms typical and over 1 ms at p99
-on a 2-core machine. The tick thread keeps the clock ticks and the early ones. With
-`fixed_rate=True` it ticks every `1 / rate_hz` only, like a ros2_control loop, which adds up
-to one period to a command's round trip.
+`command_timeout_s`) has a new command (after a clock tick: as soon as the arms it lacked
+have theirs), but never sooner than half a period after the previous tick; otherwise on the
+clock, 1.5 periods after a command tick (a command is missing) and then every `1 / rate_hz`.
+The twin is stepped in whole MuJoCo steps so that its time follows the wall clock (at least
+one step a tick: it runs ahead only while commands come faster than the rate). The command
+that completes the set runs the tick at once in Zenoh's callback: handing it to the tick
+thread cost ~0.2 ms typical and over 1 ms at p99 on a 2-core machine. With `fixed_rate=True`
+it ticks every `1 / rate_hz` only, like a ros2_control loop, which adds up to one period to a
+command's round trip.
 
 Attachments (`sim.zenoh_backend.STAMP_FORMAT`): each state carries its own sequence number
 and the sequence number of the last command applied to that arm. `stats_key` answers Zenoh
@@ -142,6 +143,9 @@ class RobotSim:
         self._seq = 0
         self._ticks = 0
         self._pending: set[str] = set()
+        # After a clock tick, the arms whose new command it did not have: their arrival is the
+        # next tick (instead of waiting for every arm's next command, a period later).
+        self._awaited: set[str] | None = None
         # One ticker at a time (the tick thread or a command callback), with its schedule.
         self._tick_lock = threading.Lock()
         self._period = 1.0 / config.rate_hz
@@ -256,12 +260,22 @@ class RobotSim:
         period = self._period
         with self._lock:
             self._wake.clear()
+            if on_command:
+                self._awaited = None
+            else:
+                missing = self._commanded(now) - self._pending
+                self._awaited = missing or None
             self._pending.clear()
-        # Clock ticks keep their schedule (the rate holds on average despite late wake-ups); a
-        # command tick starts a new period; after a stall of more than _CATCH_UP_PERIODS the
-        # schedule restarts instead of bursting.
+        # Clock ticks keep their schedule (the rate holds on average despite late wake-ups);
+        # after a stall of more than _CATCH_UP_PERIODS the schedule restarts instead of
+        # bursting. A command tick allows 1.5 periods for the next commands: with commands at
+        # the rate, a clock tick at exactly one period would race them and run a command a
+        # hair late a whole period late.
         late = now - self._deadline > _CATCH_UP_PERIODS * period
-        self._deadline = now + period if on_command or late else self._deadline + period
+        if on_command:
+            self._deadline = now + 1.5 * period
+        else:
+            self._deadline = now + period if late else self._deadline + period
         self._last = now
         # Step whole MuJoCo steps so the twin's clock follows the wall clock.
         owed = round((now - self._t0) / self._timestep) - self._steps_done
@@ -272,6 +286,11 @@ class RobotSim:
             self.error = f"robot-sim: tick failed: {type(exc).__name__}: {exc}"
             self._wake.set()
         self._steps_done += n
+
+    def _commanded(self, now: float) -> set[str]:
+        """Arms with a command in the last `command_timeout_s` (`_lock` held)."""
+        timeout = self.config.command_timeout_s
+        return {a.robot for a in self._arms.values() if now - a.command_t <= timeout}
 
     def _early_by(self, now: float) -> float:
         """How long a command tick at `now` must wait [s] (`_tick_lock` held): half a period
@@ -356,8 +375,10 @@ class RobotSim:
         timeout = self.config.command_timeout_s
         with self._lock:
             commanded = {a.robot for a in self._arms.values() if now - a.command_t <= timeout}
+            commanded.add(arm.robot)
             self._pending.add(arm.robot)
-            complete = self._pending >= commanded
+            awaited = self._awaited & commanded if self._awaited else set()
+            complete = self._pending >= (awaited or commanded)
             if seq > 0:
                 if arm.command_seq > 0 and seq > arm.command_seq + 1:
                     arm.lost += seq - arm.command_seq - 1

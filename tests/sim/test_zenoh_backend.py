@@ -284,3 +284,37 @@ def test_close_is_idempotent_and_final(raw_link):
     backend.close()
     with pytest.raises(BackendError, match="closed"):
         backend.send_joint_velocities("right_arm", np.zeros(6))
+
+
+def _echoed(backend: ZenohBackend, robot: str, seq: int) -> bool:
+    with backend._lock:
+        return backend._links[robot].last_echo >= seq
+
+
+def test_a_command_completing_the_set_ticks_at_once_even_after_a_clock_tick(cell_model):
+    """At 2 Hz (0.5 s periods; a command tick may come half a period after the last tick):
+    the left arm's command alone is applied by a clock tick; the right arm's command that
+    follows is then a complete set by itself, applied half a period later rather than with
+    the next clock tick a whole period later."""
+    ep = free_endpoint()
+    sim = make_sim(cell_model, ZenohConfig(listen=(ep,)), rate_hz=2.0, command_timeout_s=3.0)
+    backend = ZenohBackend(ROBOTS, ZenohConfig(connect=(ep,)))
+    try:
+        assert backend.wait_for_states(10.0)
+        v = np.zeros(6)
+        for robot in ROBOTS:
+            backend.send_joint_velocities(robot, v)
+        right_seq = backend._links["right_arm"].command_seq
+        # A full set: one command tick, at most half a period after the last tick.
+        assert wait_until(lambda: _echoed(backend, "right_arm", right_seq), 2.0) < 0.4
+        backend.send_joint_velocities("left_arm", v)
+        left_seq = backend._links["left_arm"].command_seq
+        # Not a full set: the clock tick (1.5 periods after the command tick) applies it.
+        wait_until(lambda: _echoed(backend, "left_arm", left_seq), 2.0)
+        backend.send_joint_velocities("right_arm", v)
+        right_seq = backend._links["right_arm"].command_seq
+        took = wait_until(lambda: _echoed(backend, "right_arm", right_seq), 2.0)
+        assert 0.2 < took < 0.4, took  # half a period, not a whole one
+    finally:
+        backend.close()
+        sim.stop()
