@@ -485,6 +485,9 @@ def _fourth_envelope(r: float, sigma: float) -> float:
 
 
 def _box_bound(
+    bx: np.ndarray,
+    bu: np.ndarray,
+    nb: int,
     cx: float,
     cy: float,
     cz: float,
@@ -498,8 +501,9 @@ def _box_bound(
     D: np.ndarray,
     T: np.ndarray,
     T3: np.ndarray,
-) -> tuple[float, float]:
-    """(||Dd(centre)||_2, an upper bound of ||Dd|| over the box) by Taylor's theorem.
+) -> float:
+    """||Dd(centre)||_2 of the box (centre c, half sides h); stores the box and an upper
+    bound of ||Dd|| over it, by Taylor's theorem, at slot nb of bx (n, 6) and bu (n,).
 
     For x = centre + h in the box: Dd(x) = Dd(c) + D2d(c)[h] + D3d(c)[h, h] / 2 + R with
     ||D2d(c)[h]||_2 <= sqrt(lambda_max(G)) |h| (G the Gram matrix of the exact second
@@ -643,45 +647,14 @@ def _box_bound(
     )
     # `val` leaves out the far centres (at most `far`): a lower bound only up to `far`, which
     # is harmless (lower bounds only decide which boxes to split, never the result)
-    return val, (min(taylor, z0) + far) * (1.0 + 1e-12)
-
-
-def _seed_lower(
-    C: np.ndarray,
-    W: np.ndarray,
-    wn: np.ndarray,
-    sigma: float,
-    D: np.ndarray,
-    T: np.ndarray,
-    T3: np.ndarray,
-) -> float:
-    """max ||Dd|| over each centre and the sphere of radius sigma around it (where one
-    kernel's gradient peaks) in 26 directions: a good lower bound early prunes most boxes."""
-    lower = 0.0
-    K = C.shape[0]
-    for i in range(K):
-        for a in range(-1, 2):
-            for b in range(-1, 2):
-                for c in range(-1, 2):
-                    r = math.sqrt(a * a + b * b + c * c)
-                    f = sigma / r if r > 0 else 0.0
-                    v, _ = _box_bound(
-                        C[i, 0] + a * f,
-                        C[i, 1] + b * f,
-                        C[i, 2] + c * f,
-                        0.0,
-                        0.0,
-                        0.0,
-                        C,
-                        W,
-                        wn,
-                        sigma,
-                        D,
-                        T,
-                        T3,
-                    )
-                    lower = max(lower, v)
-    return lower
+    bx[nb, 0] = cx
+    bx[nb, 1] = cy
+    bx[nb, 2] = cz
+    bx[nb, 3] = hx
+    bx[nb, 4] = hy
+    bx[nb, 5] = hz
+    bu[nb] = (min(taylor, z0) + far) * (1.0 + 1e-12)
+    return val
 
 
 def lipschitz_sample(C: np.ndarray, W: np.ndarray, sigma: float) -> float:
@@ -755,7 +728,7 @@ def lipschitz_bound(
     the centres' bounding box grown by m sigma: a box's bound is a third-order Taylor bound
     around its centre (see `_box_bound`); boxes whose bound
     exceeds both (1 + rel_tol) times the best value seen and `enough` (a bound below `enough`
-    is all the caller needs) are split in 8. Outside the grown box
+    is all the caller needs) are split in 2 across their longest side. Outside the grown box
     every centre is at least m sigma away, where ||Dd|| <= sum |W_i| gamma(m sigma) with
     gamma(r) = r / sigma^2 exp(-r^2 / (2 sigma^2)) the largest gradient of one kernel.
     Returns (upper bound, largest value seen (a lower bound), boxes evaluated).
@@ -784,7 +757,9 @@ def lipschitz_bound(
     D = np.zeros((3, 3))
     T = np.zeros((3, 3, 3))
     T3 = np.zeros((3, 10))
-    lower = _seed_lower(C, W, wn, sigma, D, T, T3)
+    # values of ||Dd|| at each centre and 26 points at distance sigma around it (where one
+    # kernel's gradient peaks; `lipschitz_sample`): a good lower bound early prunes most boxes
+    lower = lipschitz_sample(C, W, sigma)
     # grow m until the outside is negligible against the scale of the field
     m = 4.0
     scale = wsum * math.exp(-0.5) / sigma
@@ -815,15 +790,8 @@ def lipschitz_bound(
                 cx = lo0 - m * sigma + (2 * a + 1) * hx
                 cy = lo1 - m * sigma + (2 * b + 1) * hy
                 cz = lo2 - m * sigma + (2 * c + 1) * hz
-                v, u = _box_bound(cx, cy, cz, hx, hy, hz, C, W, wn, sigma, D, T, T3)
+                v = _box_bound(bx, bu, nb, cx, cy, cz, hx, hy, hz, C, W, wn, sigma, D, T, T3)
                 lower = max(lower, v)
-                bx[nb, 0] = cx
-                bx[nb, 1] = cy
-                bx[nb, 2] = cz
-                bx[nb, 3] = hx
-                bx[nb, 4] = hy
-                bx[nb, 5] = hz
-                bu[nb] = u
                 nb += 1
     evaluated = nb
     settled = outside
@@ -844,27 +812,447 @@ def lipschitz_bound(
         cx = bx[nb, 0]
         cy = bx[nb, 1]
         cz = bx[nb, 2]
-        hx = 0.5 * bx[nb, 3]
-        hy = 0.5 * bx[nb, 4]
-        hz = 0.5 * bx[nb, 5]
+        hx = bx[nb, 3]
+        hy = bx[nb, 4]
+        hz = bx[nb, 5]
+        # split in two across the longest side (finer than in 8: fewer boxes in all)
+        ax = 0
+        if hy > hx and hy >= hz:
+            ax = 1
+        elif hz > hx and hz > hy:
+            ax = 2
         for a in range(2):
-            for b in range(2):
-                for c in range(2):
-                    ccx = cx + (2 * a - 1) * hx
-                    ccy = cy + (2 * b - 1) * hy
-                    ccz = cz + (2 * c - 1) * hz
-                    v, uu = _box_bound(ccx, ccy, ccz, hx, hy, hz, C, W, wn, sigma, D, T, T3)
-                    lower = max(lower, v)
-                    bx[nb, 0] = ccx
-                    bx[nb, 1] = ccy
-                    bx[nb, 2] = ccz
-                    bx[nb, 3] = hx
-                    bx[nb, 4] = hy
-                    bx[nb, 5] = hz
-                    bu[nb] = uu
-                    nb += 1
-                    evaluated += 1
+            sg = 2 * a - 1
+            ccx = cx
+            ccy = cy
+            ccz = cz
+            nhx = hx
+            nhy = hy
+            nhz = hz
+            if ax == 0:
+                nhx = 0.5 * hx
+                ccx = cx + sg * nhx
+            elif ax == 1:
+                nhy = 0.5 * hy
+                ccy = cy + sg * nhy
+            else:
+                nhz = 0.5 * hz
+                ccz = cz + sg * nhz
+            v = _box_bound(bx, bu, nb, ccx, ccy, ccz, nhx, nhy, nhz, C, W, wn, sigma, D, T, T3)
+            lower = max(lower, v)
+            nb += 1
+            evaluated += 1
     return max(settled, lower), lower, evaluated
+
+
+# -- candidate ranking ------------------------------------------------------------------------
+def nn_scale(Q: np.ndarray) -> float:
+    """Median nearest-neighbour distance of the points Q (K >= 2, 3)."""
+    K = Q.shape[0]
+    dmin = np.empty(K)
+    for i in range(K):
+        best = math.inf
+        for j in range(K):
+            if j != i:
+                e0 = Q[i, 0] - Q[j, 0]
+                e1 = Q[i, 1] - Q[j, 1]
+                e2 = Q[i, 2] - Q[j, 2]
+                best = min(best, math.sqrt(e0 * e0 + e1 * e1 + e2 * e2))
+        dmin[i] = best
+    dmin.sort()
+    h = K // 2
+    if K % 2 == 1:
+        return dmin[h]
+    return 0.5 * (dmin[h - 1] + dmin[h])
+
+
+def _residuals(G: np.ndarray, Q: np.ndarray, R: np.ndarray) -> float:
+    """R <- G - Q (K, 3); the largest residual norm [m]."""
+    err = 0.0
+    for i in range(Q.shape[0]):
+        r0 = G[i, 0] - Q[i, 0]
+        r1 = G[i, 1] - Q[i, 1]
+        r2 = G[i, 2] - Q[i, 2]
+        R[i, 0] = r0
+        R[i, 1] = r1
+        R[i, 2] = r2
+        err = max(err, math.sqrt(r0 * r0 + r1 * r1 + r2 * r2))
+    return err
+
+
+def _kernel_matrix(Q: np.ndarray, sigma: float, Kmat: np.ndarray) -> None:
+    """Kmat <- the Gaussian kernel matrix (K, K) of width sigma [m] at the centres Q."""
+    K = Q.shape[0]
+    den = 2.0 * sigma * sigma
+    for i in range(K):
+        for j in range(K):
+            e0 = Q[i, 0] - Q[j, 0]
+            e1 = Q[i, 1] - Q[j, 1]
+            e2 = Q[i, 2] - Q[j, 2]
+            Kmat[i, j] = math.exp(-(e0 * e0 + e1 * e1 + e2 * e2) / den)
+
+
+def _store_step(Q: np.ndarray, Wt: np.ndarray, t: float, C: np.ndarray, W: np.ndarray) -> None:
+    """A step's centres C <- Q and weights W <- t Wt (K, 3)."""
+    for i in range(Q.shape[0]):
+        for a in range(3):
+            C[i, a] = Q[i, a]
+            W[i, a] = t * Wt[i, a]
+
+
+def _advance(Kmat: np.ndarray, W: np.ndarray, Q: np.ndarray) -> None:
+    """Q <- Q + Kmat W: the keypoints moved by the step with weights W (K, 3)."""
+    K = Q.shape[0]
+    for i in range(K):
+        d0 = 0.0
+        d1 = 0.0
+        d2 = 0.0
+        for j in range(K):
+            k = Kmat[i, j]
+            d0 += k * W[j, 0]
+            d1 += k * W[j, 1]
+            d2 += k * W[j, 2]
+        Q[i, 0] += d0
+        Q[i, 1] += d1
+        Q[i, 2] += d2
+
+
+#: `_next_weights` outcomes (1 and 2 are the fits' own status codes)
+_PROCEED = 0
+_SINGULAR = 1
+_FULL = 2
+_CONVERGED = 3
+_STOP = 4
+
+
+def _next_weights(
+    G: np.ndarray,
+    Q: np.ndarray,
+    R: np.ndarray,
+    Kmat: np.ndarray,
+    Wt: np.ndarray,
+    width: float,
+    tol_m: float,
+    S: int,
+    max_iterations: int,
+    Cb: np.ndarray,
+) -> tuple[int, float]:
+    """The shared start of a fit iteration from the keypoints Q (K, 3): residuals R, and when
+    another step is due, its width sigma, kernel matrix Kmat and interpolating weights Wt.
+    Returns (outcome, sigma): _CONVERGED, _STOP (no further step can be made), _FULL (Cb has
+    no room), _SINGULAR (a Cholesky pivot <= 1e-4) or _PROCEED."""
+    K = Q.shape[0]
+    if _residuals(G, Q, R) <= tol_m:
+        return _CONVERGED, 0.0
+    if max_iterations == S or K < 2:
+        return _STOP, 0.0
+    if Cb.shape[0] == S:
+        return _FULL, 0.0
+    sigma = width * nn_scale(Q)
+    if not (sigma > 1e-7 and math.isfinite(sigma)):
+        return _STOP, sigma
+    _kernel_matrix(Q, sigma, Kmat)
+    if chol_solve(Kmat, R, Wt) <= 1e-4:
+        return _SINGULAR, sigma
+    for i in range(K):
+        for a in range(3):
+            if not math.isfinite(Wt[i, a]):
+                return _STOP, sigma
+    return _PROCEED, sigma
+
+
+def fit_sampled(
+    Q0: np.ndarray,
+    G: np.ndarray,
+    width: float,
+    mu: float,
+    tol_m: float,
+    max_iterations: int,
+    min_step: float,
+    X: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    Sw: np.ndarray,
+    Cb: np.ndarray,
+    Wb: np.ndarray,
+    c2b: np.ndarray,
+    g_stop: float,
+) -> tuple[int, int, bool, float]:
+    """The ranking fit of one candidate: `certified._fit_steps` with the sampled step bound
+    (`lipschitz_sample`), from the keypoints Q0 (K, 3) where the affine part and the swirls
+    put them, then the gradient estimate (`max_gradient` over X) of the map A, b, Sw and the
+    steps. The steps go into Cb, Wb (max_iterations, K, 3) and c2b (max_iterations,).
+    `g_stop` (inf: off) is the caller's "cannot win" threshold: the estimate is abandoned as
+    soon as it exceeds it (a value > g_stop is returned), and a candidate that does not
+    converge gets inf.
+
+    Returns (status, steps, converged, gradient estimate); status 1: a kernel matrix was
+    nearly singular (Cholesky pivot <= 1e-4), which needs the caller's eigen-decomposition
+    fallback; status 2: more steps than Cb holds (the outputs are then undefined).
+    """
+    n = Cb.shape[0]
+    sb, Lb, seenb = np.empty(n), np.empty(n), np.empty(n)
+    status, S, converged = fit_steps(
+        Q0, G, width, mu, tol_m, max_iterations, min_step, False, 0.0, 0.0, 0, Cb, Wb, sb, Lb, seenb
+    )
+    if status != 0:
+        return status, S, False, 0.0
+    for j in range(S):
+        c2b[j] = 0.5 / (sb[j] * sb[j])
+    if not converged and g_stop < math.inf:
+        # at least three converged candidates rank before this one: its gradient is moot
+        return 0, S, converged, math.inf
+    return 0, S, converged, max_gradient_until(X, A, b, Sw, Cb[:S], Wb[:S], c2b[:S], g_stop)
+
+
+def max_gradient_until(
+    X: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    Sw: np.ndarray,
+    C: np.ndarray,
+    W: np.ndarray,
+    c2: np.ndarray,
+    stop: float,
+) -> float:
+    """`max_gradient` over X, evaluated in chunks of 16 points and returned as soon as it
+    exceeds `stop` (then a value > stop, at most the full maximum)."""
+    n = X.shape[0]
+    Y = np.empty((16, 3))
+    J = np.empty((16, 3, 3))
+    g = 0.0
+    for n0 in range(0, n, 16):
+        n1 = min(n, n0 + 16)
+        eval_points(X[n0:n1], A, b, Sw, C, W, c2, True, Y[: n1 - n0], J[: n1 - n0])
+        for i in range(n1 - n0):
+            g = max(g, spectral_norm3(J[i]))
+        if g > stop:
+            return g
+    return g
+
+
+def ring_scores(
+    Q: np.ndarray,
+    G: np.ndarray,
+    o: np.ndarray,
+    w: np.ndarray,
+    th0: np.ndarray,
+    c_rho: np.ndarray,
+    r02: np.ndarray,
+    c_z: np.ndarray,
+    c_q: np.ndarray,
+    r0: float,
+    out: np.ndarray,
+) -> None:
+    """The predicted gradient of ring swirls (`certified._ring_scores_numpy`): for swirl n
+    about o with axis w[n // m] (m = th0.size // w.shape[0]) and the flat parameter arrays
+    th0, c_rho, r02, c_z, c_q (N,), out[n] = (the swirl's sampled sup ||J||) x (max_kl
+    |G_k - G_l| / |Y_k - Y_l| of the keypoints Q (K, 3) after the swirl, Y)."""
+    K = Q.shape[0]
+    N = th0.shape[0]
+    per = N // w.shape[0]
+    dg2 = np.empty((K, K))
+    for k in range(K):
+        for l in range(K):
+            e0 = G[k, 0] - G[l, 0]
+            e1 = G[k, 1] - G[l, 1]
+            e2 = G[k, 2] - G[l, 2]
+            dg2[k, l] = e0 * e0 + e1 * e1 + e2 * e2
+    ez = np.empty(7)
+    E = np.empty((K, 3))
+    for k in range(K):
+        for a in range(3):
+            E[k, a] = Q[k, a] - o[a]
+    Y = np.empty((K, 3))
+    for n in range(N):
+        p = n // per
+        w0 = w[p, 0]
+        w1 = w[p, 1]
+        w2 = w[p, 2]
+        t0 = th0[n]
+        cr = c_rho[n]
+        rr = r02[n]
+        cz = c_z[n]
+        cq = c_q[n]
+        for k in range(K):
+            e0 = E[k, 0]
+            e1 = E[k, 1]
+            e2 = E[k, 2]
+            z = e0 * w0 + e1 * w1 + e2 * w2
+            dl = (e0 * e0 + e1 * e1 + e2 * e2) - z * z - rr
+            th = t0 * math.exp(-cr * dl - cq * dl * dl - cz * z * z)
+            c = math.cos(th)
+            sn = math.sin(th)
+            x0 = w1 * e2 - w2 * e1
+            x1 = w2 * e0 - w0 * e2
+            x2 = w0 * e1 - w1 * e0
+            Y[k, 0] = c * e0 + sn * x0 + (1.0 - c) * z * w0
+            Y[k, 1] = c * e1 + sn * x1 + (1.0 - c) * z * w1
+            Y[k, 2] = c * e2 + sn * x2 + (1.0 - c) * z * w2
+        # max |G_k - G_l|^2 / |Y_k - Y_l|^2 (one square root at the end)
+        rest2 = 0.0
+        for k in range(K):
+            for l in range(k + 1, K):
+                e0 = Y[k, 0] - Y[l, 0]
+                e1 = Y[k, 1] - Y[l, 1]
+                e2 = Y[k, 2] - Y[l, 2]
+                rest2 = max(rest2, dg2[k, l] / max(e0 * e0 + e1 * e1 + e2 * e2, 1e-24))
+        # the sampled shear over (rho, z): theta's profile is a product of a radial and an
+        # axial factor
+        for b in range(7):
+            z = b * (2.5 / 6.0) * r0
+            ez[b] = math.exp(-cz * z * z)
+        sh = 0.0
+        at0 = abs(t0)
+        for a in range(9):
+            rho = a * (3.0 / 8.0) * r0
+            dl = rho * rho - rr
+            ar = cr + 2.0 * cq * dl
+            er = at0 * math.exp(-cr * dl - cq * dl * dl)
+            for b in range(7):
+                z = b * (2.5 / 6.0) * r0
+                th = er * ez[b]
+                sh = max(sh, 2.0 * th * rho * math.sqrt((ar * rho) ** 2 + (cz * z) ** 2))
+        out[n] = (0.5 * sh + math.sqrt(1.0 + 0.25 * sh * sh)) * math.sqrt(rest2)
+
+
+def ring_candidates(
+    o: np.ndarray,
+    uh: np.ndarray,
+    r0: float,
+    w: np.ndarray,
+    ang: np.ndarray,
+    widths: np.ndarray,
+    lifts: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """The ring swirls' parameters (`certified._ring_candidates`, flattened): out (P * A * A *
+    L, 5) = (th0, c_rho, r0^2 of the ring, c_z, c_q) over the axes w (P, 3) with angles ang,
+    the radial and axial widths (A,) and the lifts (L,), in C order."""
+    A = widths.shape[0]
+    L = lifts.shape[0]
+    n = 0
+    for p in range(w.shape[0]):
+        zi = r0 * (w[p, 0] * uh[0] + w[p, 1] * uh[1] + w[p, 2] * uh[2])
+        R2 = max(r0 * r0 - zi * zi, 1e-12 * r0 * r0)
+        for a in range(A):
+            cq = 0.5 / (2.0 * r0 * widths[a] * r0) ** 2
+            for b in range(A):
+                cz = 0.5 / (widths[b] * r0) ** 2
+                th0 = ang[p] * math.exp(cz * (zi * zi))
+                for m in range(L):
+                    out[n, 0] = th0
+                    out[n, 1] = lifts[m] * cq * R2
+                    out[n, 2] = R2
+                    out[n, 3] = cz
+                    out[n, 4] = cq
+                    n += 1
+
+
+def fit_steps(
+    Q0: np.ndarray,
+    G: np.ndarray,
+    width: float,
+    mu: float,
+    tol_m: float,
+    max_iterations: int,
+    min_step: float,
+    certified: bool,
+    looseness: float,
+    rel_tol: float,
+    max_boxes: int,
+    Cb: np.ndarray,
+    Wb: np.ndarray,
+    sb: np.ndarray,
+    Lb: np.ndarray,
+    seenb: np.ndarray,
+) -> tuple[int, int, bool]:
+    """`certified._fit_steps` from the keypoints Q0 (K, 3): each step's Lipschitz bound is
+    the proven one (`lipschitz_bound`, or the crude sum_i |W_i| max|grad phi| when smaller)
+    when `certified`, else the sampled one (`lipschitz_sample`). Step j goes into Cb[j], Wb[j]
+    (K, 3), sb[j] (sigma), Lb[j] (its bound, capped at mu) and seenb[j] (its sampled
+    Lipschitz constant; certified only).
+
+    Returns (status, steps, converged); status 1: a nearly singular kernel matrix (the
+    caller's eigen-decomposition fallback is needed), 2: more steps than the buffers hold
+    (then the outputs are undefined).
+    """
+    K = Q0.shape[0]
+    Q = Q0.copy()
+    Kmat = np.empty((K, K))
+    R = np.empty((K, 3))
+    Wt = np.empty((K, 3))
+    S = 0
+    converged = False
+    for _ in range(max_iterations + 1):
+        code, sigma = _next_weights(G, Q, R, Kmat, Wt, width, tol_m, S, max_iterations, Cb)
+        if code == _CONVERGED:
+            converged = True
+            break
+        if code == _STOP:
+            break
+        if code != _PROCEED:
+            return code, S, False
+        seen = 0.0
+        if certified:
+            wsum = 0.0
+            for i in range(K):
+                wsum += math.sqrt(Wt[i, 0] ** 2 + Wt[i, 1] ** 2 + Wt[i, 2] ** 2)
+            upper, seen, _ = lipschitz_bound(Q, Wt, sigma, rel_tol, mu, max_boxes)
+            crude = wsum * math.exp(-0.5) / sigma * (1 + 1e-12)
+            ub = min(upper, crude)
+        else:
+            ub = lipschitz_sample(Q, Wt, sigma)
+        t = 1.0 if ub <= mu else mu / ub
+        if t < min_step or (certified and t < 0.5 and ub > looseness * seen):
+            break
+        _store_step(Q, Wt, t, Cb[S], Wb[S])
+        sb[S] = sigma
+        Lb[S] = min(ub, mu) if t == 1.0 else mu
+        seenb[S] = t * seen
+        _advance(Kmat, Wb[S], Q)
+        S += 1
+    return 0, S, converged
+
+
+def crossing_pair(Q: np.ndarray, G: np.ndarray) -> tuple[int, int, float]:
+    """The keypoint pair whose straight paths Q -> G come closest, relative to their
+    distance (`certified._uncrossing_swirls`): (i, j, severity), the first minimum in row-major
+    order (as numpy's argmin), severity = min_t |U + t V| / max(|U|, |U + V|) over t in
+    [0, 1] (U = Q_i - Q_j, V the difference of their residuals)."""
+    K = Q.shape[0]
+    bi = 0
+    bj = 0
+    best = math.inf
+    for i in range(K):
+        for j in range(K):
+            if i == j:
+                continue
+            u0 = Q[i, 0] - Q[j, 0]
+            u1 = Q[i, 1] - Q[j, 1]
+            u2 = Q[i, 2] - Q[j, 2]
+            v0 = (G[i, 0] - Q[i, 0]) - (G[j, 0] - Q[j, 0])
+            v1 = (G[i, 1] - Q[i, 1]) - (G[j, 1] - Q[j, 1])
+            v2 = (G[i, 2] - Q[i, 2]) - (G[j, 2] - Q[j, 2])
+            vv = v0 * v0 + v1 * v1 + v2 * v2
+            t = -(u0 * v0 + u1 * v1 + u2 * v2) / (vv if vv > 0 else 1.0)
+            t = min(max(t, 0.0), 1.0)
+            d0 = u0 + t * v0
+            d1 = u1 + t * v1
+            d2 = u2 + t * v2
+            dmin = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            e0 = u0 + v0
+            e1 = u1 + v1
+            e2 = u2 + v2
+            scale = max(
+                math.sqrt(u0 * u0 + u1 * u1 + u2 * u2), math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+            )
+            sev = dmin / (scale if scale > 0 else 1.0)
+            if sev < best:
+                best = sev
+                bi = i
+                bj = j
+    return bi, bj, best
 
 
 _NAMES = (
@@ -876,8 +1264,20 @@ _NAMES = (
     "max_gradient",
     "pose_one",
     "chol_solve",
+    "fit_sampled",
+    "nn_scale",
+    "ring_scores",
+    "max_gradient_until",
+    "ring_candidates",
+    "fit_steps",
+    "crossing_pair",
 )
 _HELPERS = (
+    "_next_weights",
+    "_residuals",
+    "_kernel_matrix",
+    "_store_step",
+    "_advance",
     "_step_disp",
     "_swirl",
     "eval_rotvec",
@@ -886,7 +1286,6 @@ _HELPERS = (
     "_third_envelope",
     "_fourth_envelope",
     "_box_bound",
-    "_seed_lower",
 )
 
 

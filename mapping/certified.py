@@ -22,6 +22,7 @@ rotation vectors that remain, so Psi is exact at the keypoints and smooth in p.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import math
 import time
@@ -665,6 +666,48 @@ def _fit_steps(
     return out
 
 
+def _certified_fast(kern, P, G, Mb, w, *, mu, tol_m, max_iterations, rel_tol) -> _Steps | None:
+    """`_fit_steps` with the certified bound in one compiled call
+    (`_kernels_cdiff.fit_steps`), or None when it needs the numpy path (a nearly singular
+    kernel matrix, or more than `_RANK_STEPS` steps)."""
+    M, b, Sw = Mb
+    K = P.shape[0]
+    n = min(max_iterations, _RANK_STEPS)
+    Cb, Wb = np.empty((n, K, 3)), np.empty((n, K, 3))
+    sb, Lb, seenb = np.empty(n), np.empty(n), np.empty(n)
+    status, S, conv = kern["fit_steps"](
+        _frame_points(P, M, b, Sw),
+        np.ascontiguousarray(G),
+        float(w),
+        mu,
+        tol_m,
+        max_iterations,
+        _MIN_STEP,
+        True,
+        _MAX_LOOSENESS,
+        rel_tol,
+        _MAX_BOXES,
+        Cb,
+        Wb,
+        sb,
+        Lb,
+        seenb,
+    )
+    if status:
+        return None
+    return _Steps(
+        M,
+        b,
+        Sw,
+        list(Cb[:S]),
+        list(Wb[:S]),
+        sb[:S].tolist(),
+        Lb[:S].tolist(),
+        seenb[:S].tolist(),
+        bool(conv),
+    )
+
+
 def _build(
     P: np.ndarray,
     G: np.ndarray,
@@ -704,16 +747,27 @@ def _swirl_axes(
         return None
     uh = u / d
     q_min = quat.from_rotvec(quat.rotation_between(u, G[i] - G[j]))
-    psi = np.linspace(0.0, 2 * np.pi, 12, endpoint=False)
-    rv = quat.to_rotvec(
-        quat.mul(np.broadcast_to(q_min, (12, 4)), quat.from_rotvec(psi[:, None] * uh))
-    )
-    ang = np.linalg.norm(rv, axis=1)
+    # q = q_min (x) (cos(psi / 2), sin(psi / 2) uh) written out (quat.mul), as rotation
+    # vectors (quat.to_rotvec: the representative with w >= 0)
+    a0, av = q_min[0], q_min[1:]
+    c, s = _PSI_COS, _PSI_SIN
+    qw = a0 * c - (av @ uh) * s
+    qv = np.outer(s, a0 * uh + _cross(av, uh)) + np.outer(c, av)
+    qv *= np.where(qw < 0.0, -1.0, 1.0)[:, None]
+    sv = np.sqrt((qv * qv).sum(1))
+    angle = 2.0 * np.arctan2(sv, np.abs(qw))
+    ok = sv > 1e-12
+    rv = qv * np.where(ok, angle / np.where(ok, sv, 1.0), 2.0)[:, None]
+    ang = np.sqrt((rv * rv).sum(1))
     ok = ang > 1e-6
     if not ok.any():
         return None
     rv, ang = rv[ok], ang[ok]
     return 0.5 * (Q[i] + Q[j]), uh, 0.5 * d, rv / ang[:, None], ang
+
+
+_PSI = np.linspace(0.0, 2 * np.pi, 12, endpoint=False)
+_PSI_COS, _PSI_SIN = np.cos(0.5 * _PSI), np.sin(0.5 * _PSI)
 
 
 def _best_swirl(Q: np.ndarray, G: np.ndarray, i: int, j: int) -> np.ndarray | None:
@@ -785,15 +839,10 @@ def _frame_rest(Y: np.ndarray, G: np.ndarray) -> np.ndarray:
     return (dg[off] / np.maximum(dy[..., off], 1e-12)).max(-1)
 
 
-def _ring_swirl(Q: np.ndarray, G: np.ndarray, i: int, j: int) -> np.ndarray | None:
-    """The ring swirl about the midpoint of keypoints i and j that turns their difference onto
-    their goals' difference: theta is largest on the circle through both keypoints (flat
-    there) and falls off in rho^2 and z (`swirl_numpy`, c_q > 0), so the keypoints turn
-    rigidly and the shear sits between them and their neighbours. Over the free turn psi about
-    the difference (12 values), the widths (`_RING_WIDTHS`) and the lift (`_RING_LIFTS`), the
-    candidate with the lowest predicted gradient is taken: its certified gradient bound times
-    the Lipschitz lower bound of what remains (the keypoints after the swirl to their goals).
-    """
+def _ring_candidates(Q: np.ndarray, G: np.ndarray, i: int, j: int) -> dict[str, Any] | None:
+    """The ring swirls `_ring_swirl` chooses from: centre o, axes w (P, 3), the radius r0 and
+    the parameters th0, c_rho, r02, c_z, c_q as contiguous (P, A, B, L) arrays (turn psi,
+    radial width, axial width, lift)."""
     axes = _swirl_axes(Q, G, i, j)
     if axes is None:
         return None
@@ -805,12 +854,29 @@ def _ring_swirl(Q: np.ndarray, G: np.ndarray, i: int, j: int) -> np.ndarray | No
     cq = 0.5 / (2.0 * r0 * wr * r0) ** 2  # (A,)
     cz = 0.5 / (wr * r0) ** 2  # (B,)
     lift = np.asarray(_RING_LIFTS)
-    P_, A_, B_, L_ = len(ang), len(wr), len(wr), len(lift)
-    c_q = np.broadcast_to(cq[None, :, None, None], (P_, A_, B_, L_))
-    c_z = np.broadcast_to(cz[None, None, :, None], (P_, A_, B_, L_))
-    r02 = np.broadcast_to(R2[:, None, None, None], (P_, A_, B_, L_))
+    shape = (len(ang), len(wr), len(wr), len(lift))
+    c_q = np.broadcast_to(cq[None, :, None, None], shape)
+    c_z = np.broadcast_to(cz[None, None, :, None], shape)
+    r02 = np.broadcast_to(R2[:, None, None, None], shape)
     c_rho = lift[None, None, None, :] * c_q * r02
     th0 = ang[:, None, None, None] * np.exp(c_z * zi[:, None, None, None] ** 2)
+    return {
+        "o": o,
+        "w": np.ascontiguousarray(w),
+        "r0": r0,
+        **{
+            k: np.ascontiguousarray(v, dtype=float)
+            for k, v in (("th0", th0), ("c_rho", c_rho), ("r02", r02), ("c_z", c_z), ("c_q", c_q))
+        },
+    }
+
+
+def _ring_scores_numpy(Q: np.ndarray, G: np.ndarray, rc: Mapping[str, Any]) -> np.ndarray:
+    """The predicted gradient (P, A, B, L) of the ring swirls `rc` (`_ring_candidates`): the
+    swirl's sampled ||J|| times the Lipschitz lower bound of what remains (the keypoints
+    after the swirl to their goals). The reference of `_kernels_cdiff.ring_scores`."""
+    o, w = rc["o"], rc["w"]
+    th0, c_rho, r02, c_z, c_q = (rc[k] for k in ("th0", "c_rho", "r02", "c_z", "c_q"))
     E = Q - o  # (K, 3)
     z = (E @ w.T).T  # (P, K)
     rho2 = (E**2).sum(1)[None, :] - z**2
@@ -826,12 +892,48 @@ def _ring_swirl(Q: np.ndarray, G: np.ndarray, i: int, j: int) -> np.ndarray | No
     RE = c * E + sn * wx + (1 - c) * z[:, None, None, None, :, None] * wv
     Y = o + RE  # (..., K, 3)
     rest = _frame_rest(Y, G)  # (P, A, B, L)
-    gs = _swirl_sampled(th0, c_rho, r02, c_z, c_q, r0)
-    score = gs * rest
-    a, b_, k_, l_ = np.unravel_index(np.argmin(score), score.shape)
-    return np.concatenate(
-        [o, w[a], [th0[a, b_, k_, l_], c_rho[a, b_, k_, l_], R2[a], cz[k_], cq[b_]]]
-    )
+    return _swirl_sampled(th0, c_rho, r02, c_z, c_q, rc["r0"]) * rest
+
+
+def _ring_swirl(Q: np.ndarray, G: np.ndarray, i: int, j: int) -> np.ndarray | None:
+    """The ring swirl about the midpoint of keypoints i and j that turns their difference onto
+    their goals' difference: theta is largest on the circle through both keypoints (flat
+    there) and falls off in rho^2 and z (`swirl_numpy`, c_q > 0), so the keypoints turn
+    rigidly and the shear sits between them and their neighbours. Over the free turn psi about
+    the difference (12 values), the widths (`_RING_WIDTHS`) and the lift (`_RING_LIFTS`), the
+    candidate with the lowest predicted gradient is taken: its sampled gradient times the
+    Lipschitz lower bound of what remains (the keypoints after the swirl to their goals).
+    """
+    if not _kernels.enabled():
+        rc = _ring_candidates(Q, G, i, j)
+        if rc is None:
+            return None
+        th0 = rc["th0"]
+        score = _ring_scores_numpy(Q, G, rc)
+        n = np.unravel_index(np.argmin(score), score.shape)
+        return np.concatenate(
+            [
+                rc["o"],
+                rc["w"][n[0]],
+                [th0[n], rc["c_rho"][n], rc["r02"][n], rc["c_z"][n], rc["c_q"][n]],
+            ]
+        )
+    # compiled: the same candidates and scores, in two calls
+    axes = _swirl_axes(Q, G, i, j)
+    if axes is None:
+        return None
+    o, uh, r0, w, ang = axes
+    kern = _kc.kernels()
+    prm = np.empty((len(ang) * len(_RING_WIDTHS) ** 2 * len(_RING_LIFTS), 5))
+    kern["ring_candidates"](o, uh, r0, w, ang, _RING_WIDTHS_A, _RING_LIFTS_A, prm)
+    score = np.empty(prm.shape[0])
+    kern["ring_scores"](Q, G, o, w, *prm.T.copy(), r0, score)
+    n = int(np.argmin(score))
+    return np.concatenate([o, w[n // (prm.shape[0] // len(ang))], prm[n]])
+
+
+_RING_WIDTHS_A = np.asarray(_RING_WIDTHS, dtype=float)
+_RING_LIFTS_A = np.asarray(_RING_LIFTS, dtype=float)
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -860,26 +962,67 @@ def _uncrossing_swirls(Q: np.ndarray, G: np.ndarray, max_swirls: int = 3) -> np.
     worst first.
     """
     out = []
+    fast = _kernels.enabled()
+    if fast:
+        kern = _kc.kernels()
+        G = np.ascontiguousarray(G)
     for _ in range(max_swirls):
-        R = G - Q
-        U = Q[:, None, :] - Q[None, :, :]
-        V = R[:, None, :] - R[None, :, :]
-        vv = (V**2).sum(-1)
-        t = np.clip(-(U * V).sum(-1) / np.where(vv > 0, vv, 1.0), 0.0, 1.0)
-        dmin = np.sqrt(((U + t[..., None] * V) ** 2).sum(-1))
-        scale = np.maximum(np.sqrt((U**2).sum(-1)), np.sqrt(((U + V) ** 2).sum(-1)))
-        sev = dmin / np.where(scale > 0, scale, 1.0)
-        np.fill_diagonal(sev, np.inf)
-        i, j = np.unravel_index(np.argmin(sev), sev.shape)
-        if sev[i, j] >= _CROSSING:
-            break
+        if fast:
+            i, j, sev_ij = kern["crossing_pair"](np.ascontiguousarray(Q), G)
+            if sev_ij >= _CROSSING:
+                break
+        else:
+            i, j = _crossing_pair_numpy(Q, G)
+            if _crossing_severity(Q, G)[i, j] >= _CROSSING:
+                break
         # K <= 4 (Simulation 2): the least-squares swirl, which the benchmarks favour there
         sw = (_ring_swirl if Q.shape[0] >= 5 else _best_swirl)(Q, G, i, j)
         if sw is None:
             break
-        Q = swirl_numpy(Q, None, sw)[0]
+        Q = _apply_swirls(Q, sw[None, :])
         out.append(sw)
     return as_swirls(np.array(out))
+
+
+def _crossing_severity(Q: np.ndarray, G: np.ndarray) -> np.ndarray:
+    """(K, K): how close the straight paths of two keypoints to their goals come, relative
+    to their distance (inf on the diagonal); the reference of `_kernels_cdiff.crossing_pair`."""
+    R = G - Q
+    U = Q[:, None, :] - Q[None, :, :]
+    V = R[:, None, :] - R[None, :, :]
+    vv = (V**2).sum(-1)
+    t = np.clip(-(U * V).sum(-1) / np.where(vv > 0, vv, 1.0), 0.0, 1.0)
+    dmin = np.sqrt(((U + t[..., None] * V) ** 2).sum(-1))
+    scale = np.maximum(np.sqrt((U**2).sum(-1)), np.sqrt(((U + V) ** 2).sum(-1)))
+    sev = dmin / np.where(scale > 0, scale, 1.0)
+    np.fill_diagonal(sev, np.inf)
+    return sev
+
+
+def _crossing_pair_numpy(Q: np.ndarray, G: np.ndarray) -> tuple[int, int]:
+    sev = _crossing_severity(Q, G)
+    i, j = np.unravel_index(np.argmin(sev), sev.shape)
+    return int(i), int(j)
+
+
+def _apply_swirls(Q: np.ndarray, Sw: np.ndarray) -> np.ndarray:
+    """The points Q (N, 3) moved by the swirls Sw (n, 11), in order."""
+    if not _kernels.enabled():
+        for sw in Sw:
+            Q = swirl_numpy(Q, None, sw)[0]
+        return Q
+    Q = np.ascontiguousarray(Q, dtype=float)
+    Y = np.empty_like(Q)
+    none = np.zeros((0, Q.shape[0], 3))
+    _kc.kernels()["eval_points"](
+        Q, _EYE, _ZERO3, as_swirls(Sw), none, none, np.zeros(0), False, Y, _NO_JAC
+    )
+    return Y
+
+
+_EYE = np.eye(3)
+_ZERO3 = np.zeros(3)
+_NO_JAC = np.empty((0, 3, 3))
 
 
 def _estimate_points(P: np.ndarray) -> np.ndarray:
@@ -892,12 +1035,13 @@ def _estimate_points(P: np.ndarray) -> np.ndarray:
     axes = [np.linspace(lo[i], hi[i], _ESTIMATE_GRID) for i in range(3)]
     X = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     if P.shape[0] < 2:
-        return np.concatenate([X, P])
+        return np.concatenate([P, X])
     D = np.sqrt(((P[:, None, :] - P[None, :, :]) ** 2).sum(-1))
     np.fill_diagonal(D, np.inf)
     r = D.min(1)[:, None, None] / 3.0
     around = (P[:, None, :] + r * np.vstack([np.eye(3), -np.eye(3)])[None]).reshape(-1, 3)
-    return np.concatenate([X, P, around])
+    # keypoints first: the gradient peaks near them, so an abandoned estimate stops early
+    return np.ascontiguousarray(np.concatenate([P, around, X]))
 
 
 def _gradient_estimate(m: CertifiedMap, X: np.ndarray) -> float:
@@ -1004,17 +1148,31 @@ def fit_cdiff(
     blank = FitReport("cdiff", 0.0, 0.0, (), 0, False, 0.0)
 
     def attempt(goal: np.ndarray, Mb: tuple[np.ndarray, ...], w: float, bound: Any):
-        st = _fit_steps(
-            P,
-            goal,
-            *Mb,
-            width=w,
-            mu=mu,
-            tol_m=tol_m,
-            max_iterations=max_iterations,
-            bound=bound,
-            chol=kern["chol_solve"],
-        )
+        st = None
+        if bound is certified and _kernels.enabled():
+            st = _certified_fast(
+                kern,
+                P,
+                goal,
+                Mb,
+                w,
+                mu=mu,
+                tol_m=tol_m,
+                max_iterations=max_iterations,
+                rel_tol=rel_tol,
+            )
+        if st is None:
+            st = _fit_steps(
+                P,
+                goal,
+                *Mb,
+                width=w,
+                mu=mu,
+                tol_m=tol_m,
+                max_iterations=max_iterations,
+                bound=bound,
+                chol=kern["chol_solve"],
+            )
         m = _build(P, G, st, rel_tol, blank, ori)
         return m, st, _gradient_estimate(m, X)
 
@@ -1038,17 +1196,39 @@ def fit_cdiff(
             frames.append((name + "+swirl", (M0, b0, Sw)))
     cands = [(name, Mb, w) for name, Mb in frames for w in widths]
 
-    # rank the candidates with sampled step bounds (fast), then fit the best one certified
-    order = [0]
-    if len(cands) > 1:
-        ranked = []
-        for i, (_, Mb, w) in enumerate(cands):
-            _, st, g = attempt(G, Mb, w, sampled)
-            ranked.append((not st.converged, g, i))
-        order = [i for _, _, i in sorted(ranked)]
+    # rank the candidates with sampled step bounds (fast), then fit the best one certified;
+    # ranked first for the winner only (what cannot win is abandoned early), and again for
+    # the runners-up only if the winner's certified fit does not converge (rare)
+    def ranking(keep: int) -> list[int]:
+        if len(cands) == 1:
+            return [0]
+        return _rank(
+            cands,
+            len(widths),
+            P,
+            G,
+            lambda Mb, w: attempt(G, Mb, w, sampled),
+            kern,
+            mu=mu,
+            tol_m=tol_m,
+            max_iterations=max_iterations,
+            X=X,
+            keep=keep,
+        )
+
+    order = ranking(1)
     best = None
     tries = 0
-    for i in order[:_MAX_CERTIFIED_TRIES]:
+    tried: set[int] = set()
+    for k in range(_MAX_CERTIFIED_TRIES):
+        if k == 1:
+            order = ranking(_MAX_CERTIFIED_TRIES)
+        if k >= len(order):
+            break
+        i = order[k]
+        if i in tried:
+            continue
+        tried.add(i)
         name, Mb, w = cands[i]
         tries += 1
         m, st, g_exact = attempt(G, Mb, w, certified)
@@ -1130,6 +1310,91 @@ def fit_cdiff(
     if not np.isfinite(out._position(P)).all():
         raise MappingError("src: cdiff produced a non-finite map (degenerate keypoints)")
     return out
+
+
+def _frame_points(P: np.ndarray, M: np.ndarray, b: np.ndarray, Sw: np.ndarray) -> np.ndarray:
+    """Where the affine part and the swirls put the keypoints (the steps' start)."""
+    return np.ascontiguousarray(_apply_swirls(P @ M.T + b, Sw))
+
+
+#: most steps the compiled ranking fit holds (a candidate needing more is fitted in numpy)
+_RANK_STEPS = 32
+
+
+def _rank_buffers(K: int, max_iterations: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    n = min(max_iterations, _RANK_STEPS)
+    return np.empty((n, K, 3)), np.empty((n, K, 3)), np.empty(n)
+
+
+#: K >= 5: frames screened with the first width; only this many get every width (<= 3)
+_SCREEN_FRAMES = 2
+#: smallest K whose frames are screened (K <= 4: every candidate, as the benchmarks favour)
+_SCREEN_MIN_K = 5
+
+
+def _rank(cands, n_widths, P, G, attempt_sampled, kern, *, mu, tol_m, max_iterations, X, keep):
+    """The candidates' indices by (not converged, sampled gradient estimate, index), exact in
+    the first `keep` places (<= 3; the rest only in order after them).
+
+    Candidates come as frames x widths (frame-major). What is skipped cannot change the
+    first `keep` places: a candidate's estimate is abandoned once it exceeds the keep-th
+    best converged estimate so far (`fit_sampled`'s g_stop), and a candidate that does not
+    converge then needs none. For K >= `_SCREEN_MIN_K` each frame is first fitted with the
+    first width only, and the other widths only for the `_SCREEN_FRAMES` best frames (in the
+    benchmarks the winner's frame was always among them).
+    """
+    bufs = _rank_buffers(P.shape[0], max_iterations)
+    starts: dict[int, np.ndarray] = {}
+    done: dict[int, tuple[bool, float]] = {}
+    conv_g: list[float] = []
+    n_keep = max(keep, _SCREEN_FRAMES)  # during the screening, the frames' places count too
+
+    def rank(i: int) -> None:
+        _, Mb, w = cands[i]
+        res = None
+        if _kernels.enabled():
+            if id(Mb) not in starts:
+                starts[id(Mb)] = _frame_points(P, *Mb)
+            stop = conv_g[n_keep - 1] if len(conv_g) >= n_keep else math.inf
+            res = _rank_fast(
+                kern, starts[id(Mb)], G, Mb, w, mu, tol_m, max_iterations, X, bufs, stop
+            )
+        if res is None:
+            _, st, g = attempt_sampled(Mb, w)
+            res = (st.converged, g)
+        done[i] = res
+        if res[0]:
+            bisect.insort(conv_g, res[1])
+
+    def key(i: int) -> tuple[bool, float, int]:
+        return (not done[i][0], done[i][1], i)
+
+    n_frames = len(cands) // n_widths
+    if P.shape[0] >= _SCREEN_MIN_K and n_widths > 1 and n_frames > _SCREEN_FRAMES:
+        firsts = [f * n_widths for f in range(n_frames)]
+        for i in firsts:
+            rank(i)
+        n_keep = keep
+        for i in sorted(firsts, key=key)[:_SCREEN_FRAMES]:
+            for k in range(1, n_widths):
+                rank(i + k)
+    else:
+        n_keep = keep
+        for i in range(len(cands)):
+            rank(i)
+    return sorted(done, key=key)
+
+
+def _rank_fast(kern, Q0, G, Mb, w, mu, tol_m, max_iterations, X, bufs, stop=math.inf):
+    """(converged, gradient estimate) of the sampled ranking fit of one candidate in one
+    compiled call (`_kernels_cdiff.fit_sampled`, equal to `_fit_steps` with the sampled bound
+    and `_gradient_estimate`; abandoned above `stop`, see `_rank`), or None when it needs
+    the numpy path (a nearly singular kernel matrix, or more steps than the buffers hold)."""
+    M, b, Sw = Mb
+    status, _, conv, g = kern["fit_sampled"](
+        Q0, G, float(w), mu, tol_m, max_iterations, _MIN_STEP, X, M, b, as_swirls(Sw), *bufs, stop
+    )
+    return None if status else (bool(conv), float(g))
 
 
 def _steepest_pair(P: np.ndarray, G: np.ndarray) -> tuple[int, int]:

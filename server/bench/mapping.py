@@ -149,6 +149,7 @@ def run_method(name: str, envs: list[Any], *, timing: bool = True) -> dict[str, 
         r = m.report
         row = {
             "env": env.name,
+            "keypoints": int(len(env.src)),
             "error_mm": r.error_mean_m * 1e3,
             "keypoint_error_max_mm": r.error_max_m * 1e3,
             "iterations": r.iterations,
@@ -188,6 +189,12 @@ def run_method(name: str, envs: list[Any], *, timing: bool = True) -> dict[str, 
         "reversing_rate": (sum(bool(r["reversing"]) for r in rows) / len(rows)) if rows else None,
         "fit_ms_median": _median(fit_ms),
         "fit_ms_p95": float(np.percentile(fit_ms, 95)) if fit_ms else None,
+        # Issue 9's fit targets are per keypoint count (<= 10 ms for K <= 8, <= 100 for 50).
+        "fit_ms_median_by_k": {
+            str(k): _median([r["fit_ms"] for r in rows if r["keypoints"] == k])
+            for k in sorted({r["keypoints"] for r in rows})
+        },
+        "fit_ms_median_k_le_8": _median([r["fit_ms"] for r in rows if r["keypoints"] <= 8]),
         "eval_us_median": _median(col("eval_us")),
         "batch_points_per_s": _median(col("batch_points_per_s")),
         "failures": failures[:5],

@@ -25,6 +25,8 @@ KEYS = (
     "gradient_ratio_max",
     "lipschitz_lower_bound_median",
     "fit_ms_p95",
+    "fit_ms_median_by_k",
+    "fit_ms_median_k_le_8",
     "n_failed",
 )
 
@@ -73,6 +75,11 @@ def test_bench_writes_the_issue_layout(tmp_path, capsys):
     assert tps["n_failed"] == 1 and tps["success_rate"] == 0.0
     assert doc["protocols"]["sim2"]["tadiff"]["success_rate"] == 1.0
     assert doc["paper"]["sim2"]["success_rate"]["tadiff"] == 1.0
+    # fit times per keypoint count (sim2 has K = 4 only; exp1_reverse too)
+    row = doc["protocols"]["sim2"]["tadiff"]
+    assert list(row["fit_ms_median_by_k"]) == ["4"]
+    assert row["fit_ms_median_k_le_8"] == row["fit_ms_median_by_k"]["4"]
+    assert all(r["keypoints"] == 4 for r in row["per_env"])
 
 
 def test_bench_rejects_unknown_names(capsys):
