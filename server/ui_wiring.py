@@ -36,6 +36,11 @@ class TeleopAdapter:
             return loop.snapshot()
         return _snapshot_of_state(self._services.teleop.state())
 
+    def yield_to_loop(self) -> None:
+        loop = self._loop()
+        if loop is not None:
+            loop.yield_to_ticks()
+
     def set_primary_target(self, position: np.ndarray, wxyz: np.ndarray) -> None:
         self._services.teleop.set_primary_target(
             [float(v) for v in position], [float(v) for v in wxyz]

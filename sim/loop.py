@@ -201,6 +201,12 @@ class ControlLoop:
         self._listeners: list[Any] = []
         self._old_switch_interval: float | None = None
         self._last_tick_s = 0.0
+        # For `yield_to_ticks`: the thread's next tick start (perf_counter), whether a tick
+        # runs, and a count of finished ticks to wait on.
+        self._next_tick_s = 0.0
+        self._ticking = False
+        self._ticks_done = 0
+        self._tick_cond = threading.Condition(threading.Lock())
 
         # Operator inputs (under _lock).
         self._target_p: np.ndarray | None = None
@@ -450,6 +456,34 @@ class ControlLoop:
         """The latest state (immutable; cheap; any thread)."""
         return self._snapshot
 
+    def yield_to_ticks(self, clear_s: float = 0.6e-3, timeout_s: float = 0.01) -> None:
+        """Return once the loop's thread is neither ticking nor due within clear_s [s] (after
+        at most timeout_s [s]; at once when the thread does not run or on the thread itself).
+
+        Cooperative scheduling for other threads of this process that run long stretches of
+        Python (the UI's posing): called between their pieces of work, they never hold the
+        GIL when a tick is due. Taking the GIL from a busy thread costs the loop's thread
+        ~0.7 ms typical and over 2 ms at p99 on a 2-core machine, whatever the switch
+        interval; this costs the caller at most one tick.
+        """
+        thread = self._thread
+        if thread is None or thread is threading.current_thread() or not thread.is_alive():
+            return
+        end = time.perf_counter() + timeout_s
+        with self._tick_cond:
+            while True:
+                now = time.perf_counter()
+                if now >= end:
+                    return
+                if not self._ticking and self._next_tick_s - now > clear_s:
+                    return
+                done = self._ticks_done
+                # Until the tick that runs or is due has finished.
+                self._tick_cond.wait_for(
+                    lambda done=done: self._ticks_done != done or not self.running,
+                    timeout=end - now,
+                )
+
     def _raise_priority(self) -> None:
         nice = self.config.thread_nice
         if nice is None:
@@ -477,19 +511,27 @@ class ControlLoop:
         prev_start: float | None = None
         while not self._stop_event.is_set():
             next_t += period
+            with self._tick_cond:
+                self._ticking = True
             start = time.perf_counter()
             # The world does not wait for a late tick: advance the clock (and the twin) by the
             # time that really passed (bounded: kp * dt stays far below 1).
             elapsed = period if prev_start is None else start - prev_start
             prev_start = start
             dt_s = min(max(elapsed, period), max(4 * period, MAX_CATCH_UP_S))
-            self._tick_timed(deadline_s=next_t, dt_s=dt_s)
-            now = time.perf_counter()
-            if now > next_t + period:
-                # Far behind (e.g. the process was descheduled): skip the lost slots rather
-                # than running a burst of ticks.
-                next_t = now
-                continue
+            try:
+                self._tick_timed(deadline_s=next_t, dt_s=dt_s)
+            finally:
+                now = time.perf_counter()
+                if now > next_t + period:
+                    # Far behind (e.g. the process was descheduled): skip the lost slots
+                    # rather than running a burst of ticks.
+                    next_t = now
+                with self._tick_cond:
+                    self._ticking = False
+                    self._next_tick_s = next_t
+                    self._ticks_done += 1
+                    self._tick_cond.notify_all()
             delay = next_t - now
             if delay > 0:
                 time.sleep(delay)

@@ -85,6 +85,12 @@ class TeleopPort(Protocol):
         """closure in [0, 1] (0 open, 1 closed)."""
         ...
 
+    def yield_to_loop(self) -> None:
+        """Return once the control loop's thread is neither ticking nor about to (see
+        `sim.ControlLoop.yield_to_ticks`; at once when no loop thread runs). The UI calls it
+        between the pieces of its posing work so that it never delays a tick."""
+        ...
+
 
 @runtime_checkable
 class MapPort(Protocol):

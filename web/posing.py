@@ -55,6 +55,8 @@ class CellPoser:
         for key in meshes.assets:
             ids = [g.geom_id for g in meshes.geoms if g.asset == key]
             self._by_asset[key] = np.asarray(ids, dtype=int)
+        self._drawn = sorted({int(g) for ids in self._by_asset.values() for g in ids})
+        self._wxyz = np.zeros((model.ngeom, 4))
 
     def pose(self, joint_positions: Mapping[str, np.ndarray]) -> dict[str, AssetPoses]:
         """World poses of every drawn geom, grouped by asset, for the given joint positions
@@ -71,13 +73,18 @@ class CellPoser:
                 )
             self._data.qpos[adr] = q
         mujoco.mj_kinematics(self._model, self._data)
-        # One vectorised conversion for every geom: per-asset scipy calls cost more than the
-        # kinematics itself.
-        all_wxyz = mat_to_wxyz(self._data.geom_xmat.reshape(-1, 3, 3))
+        # MuJoCo's conversion, drawn geoms only: a fraction of a vectorised numpy one, and this
+        # runs 30 times a second on a thread that shares the GIL with the control loop.
+        xmat = self._data.geom_xmat
+        wxyz = self._wxyz
+        for g in self._drawn:
+            mujoco.mju_mat2Quat(wxyz[g], xmat[g])
         out = {}
         for key, ids in self._by_asset.items():
             pos = self._data.geom_xpos[ids].copy()
-            out[key] = AssetPoses(positions=pos, wxyz=all_wxyz[ids])
+            q = wxyz[ids]
+            q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+            out[key] = AssetPoses(positions=pos, wxyz=q)
         return out
 
     def geom_pose(self, geom_id: int) -> tuple[np.ndarray, np.ndarray]:
@@ -162,7 +169,8 @@ def transform_points(T_a_b: np.ndarray, p_b: np.ndarray) -> np.ndarray:
 def transform_wxyz(T_a_b: np.ndarray, wxyz_b: np.ndarray) -> np.ndarray:
     """Orientation (4,) wxyz of a frame given in b, expressed in a."""
     q_b = np.asarray(wxyz_b, dtype=float)
-    q_a_b = mat_to_wxyz(np.asarray(T_a_b, dtype=float)[:3, :3])
+    q_a_b = np.empty(4)
+    mujoco.mju_mat2Quat(q_a_b, np.ascontiguousarray(np.asarray(T_a_b, dtype=float)[:3, :3]).ravel())
     q = quat_mul_wxyz(q_a_b, q_b / np.linalg.norm(q_b))
     return q if q[0] >= 0 else -q
 

@@ -781,11 +781,14 @@ class OperatorUI:
             for name, robot in snap.robots.items()
             if robot.joint_positions is not None
         }
+        pause = getattr(self.teleop, "yield_to_loop", None) or _no_pause
+        pause()
         poses = self._poser.pose(joints)
         with server.atomic():
             for key, node in self._asset_nodes.items():
                 if key in self._static_posed:
                     continue
+                pause()  # one node at a time between the loop's ticks (~50 us each)
                 pose = poses[key]
                 last = self._pushed.get(key)
                 # A resting twin still jitters by ~1e-9: re-sending it would make every
@@ -799,6 +802,7 @@ class OperatorUI:
                 self._pushed[key] = pose
                 node.batched_positions = pose.positions
                 node.batched_wxyzs = pose.wxyz
+            pause()
             primary = snap.robots.get(self.cell.primary.name)
             T = self._T_world_ws[self.cell.primary.name]
             if primary is not None and _finite(primary.target_position):
@@ -812,6 +816,7 @@ class OperatorUI:
             if current is not None:
                 self._sync_gizmos(transform_points(T, current[0]), transform_wxyz(T, current[1]))
             for name, (frame, line) in self._follower_nodes.items():
+                pause()
                 robot = snap.robots.get(name)
                 if robot is None or not _finite(robot.target_position):
                     frame.visible = line.visible = False
@@ -941,6 +946,10 @@ class OperatorUI:
                 shown = np.asarray(panel.target.value, dtype=float)
                 if not np.allclose(shown, current[0], atol=5e-4):
                     panel.target.value = tuple(float(v) for v in np.round(current[0], 4))
+
+
+def _no_pause() -> None:
+    return None
 
 
 def _finite(a: Any) -> bool:

@@ -149,7 +149,7 @@ def run_method(name: str, envs: list[Any], *, timing: bool = True) -> dict[str, 
         r = m.report
         row = {
             "env": env.name,
-            "keypoints": int(len(env.src)),
+            "keypoints": len(env.src),
             "error_mm": r.error_mean_m * 1e3,
             "keypoint_error_max_mm": r.error_max_m * 1e3,
             "iterations": r.iterations,

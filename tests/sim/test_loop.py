@@ -373,3 +373,49 @@ def test_loop_thread_priority_is_raised_only_for_its_own_thread():
         loop.stop()
     # the calling thread (and so the process's other threads) keep their priority
     assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == before
+
+
+def test_yield_to_ticks_returns_only_in_the_gaps_between_ticks(make_loop):
+    import time
+
+    loop, _ = make_loop(rate_hz=50.0)  # 20 ms periods: the gaps are easy to see
+    loop.set_primary_target(HOME, DOWN)
+    t0 = time.perf_counter()
+    loop.yield_to_ticks()  # no thread: at once
+    assert time.perf_counter() - t0 < 0.005
+    spans: list[tuple[float, float]] = []
+    original = loop._tick
+
+    def tick(wall_s, dt):
+        start = time.perf_counter()
+        original(wall_s, dt)
+        spans.append((start, time.perf_counter()))
+
+    loop._tick = tick
+    loop.start()
+    try:
+        while len(spans) < 3:
+            time.sleep(0.005)
+        clear_s = 0.008
+        returns = []
+        for _ in range(40):
+            loop.yield_to_ticks(clear_s=clear_s, timeout_s=0.1)
+            returns.append(time.perf_counter())
+            time.sleep(0.003)
+        # A clear_s longer than the period is never met: it returns on its timeout.
+        t0 = time.perf_counter()
+        loop.yield_to_ticks(clear_s=0.05, timeout_s=0.03)
+        waited = time.perf_counter() - t0
+    finally:
+        loop.stop()
+    checked = 0
+    for r in returns:
+        assert not any(a <= r <= b for a, b in spans), "returned during a tick"
+        later = [a for a, _ in spans if a > r]
+        if later:
+            # clear_s before the next tick, less some slack for the waiting thread's wake-up
+            assert later[0] - r > clear_s - 0.003, (later[0] - r, clear_s)
+            checked += 1
+    assert checked >= 30
+    assert 0.025 < waited < 0.06
+    assert loop.snapshot().rate_hz > 40  # the cooperative waits do not slow the loop

@@ -130,6 +130,24 @@ def test_paper_cell_meshes_fit_a_small_budget():
     poser = CellPoser(model, meshes, {a.name: a.joint_names for a in cell.arms})
     out = poser.pose({a.name: a.home_q for a in cell.arms})
     assert all(np.all(np.isfinite(p.positions)) for p in out.values())
+    # Orientations: the geoms' world rotation matrices, as unit quaternions with w >= 0.
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(5)
+    out = poser.pose({a.name: a.home_q + rng.normal(0, 0.5, 6) for a in cell.arms})
+    data = mujoco.MjData(model)
+    for a in cell.arms:
+        data.qpos[joint_addresses(model, a.name, a.joint_names)] = poser._data.qpos[
+            joint_addresses(model, a.name, a.joint_names)
+        ]
+    mujoco.mj_kinematics(model, data)
+    for key, ids in poser._by_asset.items():
+        want = Rotation.from_matrix(data.geom_xmat[ids].reshape(-1, 3, 3)).as_quat(
+            scalar_first=True
+        )
+        want *= np.where(want[:, :1] < 0, -1.0, 1.0)
+        np.testing.assert_allclose(out[key].wxyz, want, atol=1e-9)
+        assert np.all(out[key].wxyz[:, 0] >= 0)
 
 
 def test_frame_helpers_round_trip():
