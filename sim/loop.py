@@ -240,6 +240,9 @@ class ControlLoop:
         """The operator's target for the primary, in its workspace frame: position (3,) [m],
         wxyz (4,). Raises TargetError for non-finite, non-unit, out-of-box or out-of-reach
         poses (the previous target stays)."""
+        # In a gap between ticks (see yield_to_ticks): targets stream in from other threads
+        # (REST, the UI, a device) and must not hold the GIL when a tick is due.
+        self.yield_to_ticks(clear_s=0.3e-3)
         p, q = check_pose(position, wxyz)
         arm = self._arms[self._primary]
         why = arm.workspace.violation(p, q)

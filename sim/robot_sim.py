@@ -341,6 +341,9 @@ class RobotSim:
         stamp = time.time()
         self._seq += 1
         self._ticks += 1
+        # Every arm's message first, then the puts back to back: the last arm's state does
+        # not wait for the others' encoding, and the puts share the transport's wake-up.
+        out = []
         for arm in self._arms.values():
             st = self.backend.read_state(arm.robot)
             grip = st.gripper if np.isfinite(st.gripper) else 0.0
@@ -350,9 +353,9 @@ class RobotSim:
                 np.append(st.velocities, 0.0),
                 stamp_s=stamp,
             )
-            arm.publisher.put(
-                payload, attachment=struct.pack(STAMP_FORMAT, self._seq, applied[arm.robot])
-            )
+            out.append((arm, payload, struct.pack(STAMP_FORMAT, self._seq, applied[arm.robot])))
+        for arm, payload, attachment in out:
+            arm.publisher.put(payload, attachment=attachment)
             arm.published += 1
 
     # --- Zenoh callbacks ----------------------------------------------------------------------
