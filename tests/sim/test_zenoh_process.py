@@ -161,7 +161,16 @@ def test_control_loop_follows_over_zenoh_and_stops_when_robot_sim_dies(procs, ce
                 assert len(faults) <= 3, faults
                 assert backend.wait_for_states(5.0)
                 loop.reset()
+                # A fresh target first: the wait above fed none, and an engage on a stale
+                # target trips the watchdog at once.
+                loop.set_primary_target(primary, down)
                 loop.engage()
+                # Judge the next snapshot, not this one again (a slow tick on a busy machine
+                # would otherwise count one fault several times).
+                seq = snap.seq
+                while loop.snapshot().seq <= seq + 1 and time.monotonic() - t0 < timeout_s:
+                    loop.set_primary_target(primary, down)
+                    time.sleep(0.002)
                 continue
             right = snap.robots["right_arm"]
             if (
