@@ -151,13 +151,19 @@ def test_control_loop_follows_over_zenoh_and_stops_when_robot_sim_dies(procs, ce
         # On this shared 2-core machine robot-sim can stall past the 100 ms state timeout: a
         # real, latched fault. Reset and re-engage (at most 3 times), as an operator would.
         faults: list[str] = []
+        loop.set_primary_target(primary, down)
         loop.engage()
         t0 = time.monotonic()
+        seq = loop.snapshot().seq
+        while loop.snapshot().seq <= seq + 1 and time.monotonic() - t0 < timeout_s:
+            time.sleep(0.002)  # the first snapshot that knows about the engage
         while time.monotonic() - t0 < timeout_s:
             loop.set_primary_target(primary, down)
             snap = loop.snapshot()
-            if snap.fault is not None:
-                faults.append(snap.fault)
+            # A backend fault disengages; it clears itself when states flow again, so a
+            # disengaged loop without a fault had one between two looks.
+            if snap.fault is not None or not snap.engaged:
+                faults.append(snap.fault or "disengaged by a fault that has cleared")
                 assert len(faults) <= 3, faults
                 assert backend.wait_for_states(5.0)
                 loop.reset()
