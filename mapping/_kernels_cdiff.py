@@ -213,14 +213,7 @@ def max_gradient(
     c2: np.ndarray,
 ) -> float:
     """The largest Jacobian spectral norm of the map over the points X (N, 3)."""
-    n = X.shape[0]
-    Y = np.empty((n, 3))
-    J = np.empty((n, 3, 3))
-    eval_points(X, A, b, Sw, C, W, c2, True, Y, J)
-    g = 0.0
-    for i in range(n):
-        g = max(g, spectral_norm3(J[i]))
-    return g
+    return max_gradient_until(X, A, b, Sw, C, W, c2, math.inf)
 
 
 def eval_rotvec(X: np.ndarray, P: np.ndarray, Om: np.ndarray, c2: float, out: np.ndarray) -> None:

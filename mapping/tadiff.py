@@ -23,7 +23,7 @@ import numpy as np
 
 from mapping import _kernels, validate
 from mapping._compose import compose
-from mapping._report import measured_report
+from mapping._report import step_map_report
 from mapping.diff import DEFAULT_MU, check_common_options
 from mapping.steps import StepMap
 from mapping.twisted_affine import TWISTS, TwistedAffine, rot_x, rot_y, rot_z, shear
@@ -281,20 +281,17 @@ def fit_tadiff(
         prefix=prefix,
         has_orientation=src_wxyz is not None,
     )
-    m.report = measured_report(
+    m.report = step_map_report(
         m,
         "tadiff",
+        res,
         dst,
         src_wxyz,
         dst_wxyz,
-        iterations=m.steps.n_position,
-        converged=res.converged,
-        tol_m=tol_m,
-        tol_rad=tol_rad,
-        t0=t0,
-        orientation_iterations=m.steps.n_orientation,
-        message=res.message,
-        details={
+        tol_m,
+        tol_rad,
+        t0,
+        {
             "mu": mu,
             "stop_on": stop_on,
             "twist": twist_mode,
@@ -303,7 +300,6 @@ def fit_tadiff(
             "twisted_affine_error_m": f_ta,
             "twisted_affine": prefix.params,
             "orientation_reversing": bool(np.linalg.det(prefix.M) < 0),
-            "error_history_m": [float(x) for x in res.history_m],
             **info,
         },
     )

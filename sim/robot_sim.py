@@ -39,7 +39,7 @@ import numpy as np
 from sim.backend import RobotBackend
 from sim.cdr import CdrError, decode_float64_array, encode_joint_state
 from sim.errors import BackendError
-from sim.zenoh_backend import STAMP_FORMAT
+from sim.zenoh_backend import STAMP_FORMAT, read_stamps
 from sim.zenoh_session import (
     COMMAND_TOPIC,
     GRIPPER_TOPIC,
@@ -50,7 +50,6 @@ from sim.zenoh_session import (
 )
 
 STATS_TOPIC = "replica/robot_sim/stats"
-_STAMP_BYTES = struct.calcsize(STAMP_FORMAT)
 _CATCH_UP_PERIODS = 5
 
 
@@ -374,7 +373,7 @@ class RobotSim:
                 arm.rejected += 1
                 arm.last_error = f"{arm.robot}: rejected a command: {exc}"
             return
-        seq = _command_seq(sample)
+        seq = read_stamps(sample)[0] or 0
         timeout = self.config.command_timeout_s
         with self._lock:
             commanded = {a.robot for a in self._arms.values() if now - a.command_t <= timeout}
@@ -448,13 +447,3 @@ def serve_twin(
     sim = RobotSim(MujocoBackend(paper_cell()), config)
     sim.start()
     return sim
-
-
-def _command_seq(sample: Any) -> int:
-    att = sample.attachment
-    if att is None:
-        return 0
-    raw = att.to_bytes()
-    if len(raw) != _STAMP_BYTES:
-        return 0
-    return int(struct.unpack(STAMP_FORMAT, raw)[0])

@@ -364,7 +364,7 @@ class ZenohBackend:
                 raise CdrError("joint_states has non-finite positions or velocities")
             g = index.get(self._config.gripper_joint)
             gripper = float(msg.positions[g]) if g is not None else float("nan")
-            remote_seq, echo = _stamps(sample)
+            remote_seq, echo = read_stamps(sample)
         except CdrError as exc:
             with self._lock:
                 link.states_malformed += 1
@@ -420,7 +420,9 @@ class ZenohBackend:
         return None
 
 
-def _stamps(sample: Any) -> tuple[int | None, int]:
+def read_stamps(sample: Any) -> tuple[int | None, int]:
+    """The two numbers of a sample's `STAMP_FORMAT` attachment: (seq, second), or (None, 0)
+    without a well-formed one (the ROS bridge drops attachments)."""
     att = sample.attachment
     if att is None:
         return None, 0

@@ -18,17 +18,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_FLAGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
+from server.bench.ui import CHROMIUM, CHROMIUM_FLAGS  # the same headless chromium
+
 SCREENSHOTS = Path(__file__).resolve().parents[2] / "artifacts" / "screenshots"
 TOKEN = "web-tests-token-0123456789abcdef"
 HOME_M = (0.6, 0.3, 1.15)  # the primary's home tcp position (sim.config.HOME_TCP_M)
