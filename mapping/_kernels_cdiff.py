@@ -55,19 +55,23 @@ def _step_disp(
         d2 += w2 * k
         if want_jac:
             g = -2.0 * c2 * k
-            g0 = g * e0
-            g1 = g * e1
-            g2 = g * e2
-            D[0, 0] += w0 * g0
-            D[0, 1] += w0 * g1
-            D[0, 2] += w0 * g2
-            D[1, 0] += w1 * g0
-            D[1, 1] += w1 * g1
-            D[1, 2] += w1 * g2
-            D[2, 0] += w2 * g0
-            D[2, 1] += w2 * g1
-            D[2, 2] += w2 * g2
+            _add_outer(w0, w1, w2, g * e0, g * e1, g * e2, D)
     return d0, d1, d2
+
+
+def _add_outer(
+    u0: float, u1: float, u2: float, g0: float, g1: float, g2: float, D: np.ndarray
+) -> None:
+    """D += u (x) g."""
+    D[0, 0] += u0 * g0
+    D[0, 1] += u0 * g1
+    D[0, 2] += u0 * g2
+    D[1, 0] += u1 * g0
+    D[1, 1] += u1 * g1
+    D[1, 2] += u1 * g2
+    D[2, 0] += u2 * g0
+    D[2, 1] += u2 * g1
+    D[2, 2] += u2 * g2
 
 
 def _swirl(
@@ -81,11 +85,10 @@ def _swirl(
     D: np.ndarray,
 ) -> tuple[float, float, float]:
     """Swirl j: y -> o + R(sign theta, w) (y - o) with e = y - o, z = w . e, rho^2 = |e|^2 -
-    z^2, delta = rho^2 - r0^2 and theta = theta0 exp(-c_rho delta - c_q delta^2 - c_z z^2);
-    into D its Jacobian R + (w x R e) (x) grad(theta) (det = 1: grad theta is normal to
-    w x e).
+    z^2; into D its Jacobian R + (w x R e) (x) grad(theta) (det = 1: grad theta is normal to
+    w x e). theta is `_gaussian_angle`'s, or `_hyperbolic_angle`'s when delta1 > 0.
 
-    Sw[j] = (o (3), w (3, unit), theta0, c_rho, r0^2, c_z, c_q).
+    Sw[j] = (o (3), w (3, unit), theta0, c_rho, r0^2, c_z, c_q, delta0, delta1, edge).
     """
     e0 = y0 - Sw[j, 0]
     e1 = y1 - Sw[j, 1]
@@ -93,52 +96,128 @@ def _swirl(
     w0 = Sw[j, 3]
     w1 = Sw[j, 4]
     w2 = Sw[j, 5]
-    c2s = Sw[j, 7]
-    cz = Sw[j, 9]
-    cq = Sw[j, 10]
     z = w0 * e0 + w1 * e1 + w2 * e2
-    rho2 = e0 * e0 + e1 * e1 + e2 * e2 - z * z
-    dl = rho2 - Sw[j, 8]
-    th = sign * Sw[j, 6] * math.exp(-c2s * dl - cq * dl * dl - cz * z * z)
+    r2 = e0 * e0 + e1 * e1 + e2 * e2
+    if Sw[j, 12] > 0.0:
+        th, ga, gz = _hyperbolic_angle(z, r2, Sw, j, want_jac)
+    else:
+        th, ga, gz = _gaussian_angle(z, r2, Sw, j)
+    # grad theta = ga e + gz w
+    th *= sign
     c = math.cos(th)
     sn = math.sin(th)
-    wd = z
     x0 = w1 * e2 - w2 * e1
     x1 = w2 * e0 - w0 * e2
     x2 = w0 * e1 - w1 * e0
-    r0 = c * e0 + sn * x0 + (1.0 - c) * wd * w0
-    r1 = c * e1 + sn * x1 + (1.0 - c) * wd * w1
-    r2 = c * e2 + sn * x2 + (1.0 - c) * wd * w2
+    r0 = c * e0 + sn * x0 + (1.0 - c) * z * w0
+    r1 = c * e1 + sn * x1 + (1.0 - c) * z * w1
+    r2_ = c * e2 + sn * x2 + (1.0 - c) * z * w2
     if want_jac:
-        # R = c I + s [w]x + (1 - c) w w^T
-        D[0, 0] = c + (1.0 - c) * w0 * w0
-        D[0, 1] = -sn * w2 + (1.0 - c) * w0 * w1
-        D[0, 2] = sn * w1 + (1.0 - c) * w0 * w2
-        D[1, 0] = sn * w2 + (1.0 - c) * w1 * w0
-        D[1, 1] = c + (1.0 - c) * w1 * w1
-        D[1, 2] = -sn * w0 + (1.0 - c) * w1 * w2
-        D[2, 0] = -sn * w1 + (1.0 - c) * w2 * w0
-        D[2, 1] = sn * w0 + (1.0 - c) * w2 * w1
-        D[2, 2] = c + (1.0 - c) * w2 * w2
-        # + (w x R e) (x) grad theta, grad theta = -2 theta (a e + (c_z - a) z w) with
-        # a = c_rho + 2 c_q delta (grad rho^2 = 2 (e - z w))
-        u0 = w1 * r2 - w2 * r1
-        u1 = w2 * r0 - w0 * r2
-        u2 = w0 * r1 - w1 * r0
-        ar = c2s + 2.0 * cq * dl
-        g0 = -2.0 * th * (ar * e0 + (cz - ar) * z * w0)
-        g1 = -2.0 * th * (ar * e1 + (cz - ar) * z * w1)
-        g2 = -2.0 * th * (ar * e2 + (cz - ar) * z * w2)
-        D[0, 0] += u0 * g0
-        D[0, 1] += u0 * g1
-        D[0, 2] += u0 * g2
-        D[1, 0] += u1 * g0
-        D[1, 1] += u1 * g1
-        D[1, 2] += u1 * g2
-        D[2, 0] += u2 * g0
-        D[2, 1] += u2 * g1
-        D[2, 2] += u2 * g2
-    return Sw[j, 0] + r0, Sw[j, 1] + r1, Sw[j, 2] + r2
+        _rotation_matrix(c, sn, w0, w1, w2, D)
+        if ga != 0.0 or gz != 0.0:
+            ga *= sign
+            gz *= sign
+            g0 = ga * e0 + gz * w0
+            g1 = ga * e1 + gz * w1
+            g2 = ga * e2 + gz * w2
+            _add_shear(r0, r1, r2_, w0, w1, w2, g0, g1, g2, D)
+    return Sw[j, 0] + r0, Sw[j, 1] + r1, Sw[j, 2] + r2_
+
+
+def _gaussian_angle(z: float, r2: float, Sw: np.ndarray, j: int) -> tuple[float, float, float]:
+    """theta = theta0 exp(-c_rho D - c_q D^2 - c_z z^2), D = rho^2 - r0^2, and grad theta =
+    ga e + gz w: -2 theta (a e + (c_z - a) z w) with a = c_rho + 2 c_q D (grad rho^2 = 2 (e -
+    z w))."""
+    c2s = Sw[j, 7]
+    cz = Sw[j, 9]
+    cq = Sw[j, 10]
+    dl = r2 - z * z - Sw[j, 8]
+    th = Sw[j, 6] * math.exp(-c2s * dl - cq * dl * dl - cz * z * z)
+    ar = c2s + 2.0 * cq * dl
+    return th, -2.0 * th * ar, -2.0 * th * (cz - ar) * z
+
+
+def _ramp(t: float, edge: float) -> tuple[float, float]:
+    """The hyperbolic swirl's profile h(t) and h'(t): 1 for t <= 0, 0 for t >= 1, between them
+    a ramp of constant slope -1 / (1 - edge) with quadratic ends of width edge (C^1)."""
+    s = 1.0 / (1.0 - edge)
+    if t <= 0.0:
+        return 1.0, 0.0
+    if t < edge:
+        return 1.0 - 0.5 * s * t * t / edge, -s * t / edge
+    if t <= 1.0 - edge:
+        return 1.0 - s * (t - 0.5 * edge), -s
+    if t < 1.0:
+        u = 1.0 - t
+        return 0.5 * s * u * u / edge, -s * u / edge
+    return 0.0, 0.0
+
+
+def _hyperbolic_angle(
+    z: float, r2: float, Sw: np.ndarray, j: int, want_grad: bool
+) -> tuple[float, float, float]:
+    """theta = theta0 h((delta - delta0) / (delta1 - delta0)) (`_ramp`) and grad theta = ga e +
+    gz w, delta the hyperbolic distance of (rho, z) from (r_c, 0) in the half-plane rho > 0:
+    cosh delta = (|e|^2 + r_c^2) / (2 r_c rho), r_c^2 = Sw[j, 8]. rho |grad delta| = 1, so the
+    shear rho |grad theta| is at most theta0 / ((1 - edge) (delta1 - delta0)) everywhere."""
+    rc2 = Sw[j, 8]
+    rc = math.sqrt(rc2)
+    d0 = Sw[j, 11]
+    span = Sw[j, 12] - d0
+    edge = Sw[j, 13]
+    rho = math.sqrt(max(r2 - z * z, 0.0))
+    if not rho > 1e-12 * rc:
+        return 0.0, 0.0, 0.0  # on the axis: infinitely far (theta = 0 near it)
+    u = ((rho - rc) * (rho - rc) + z * z) / (2.0 * rc * rho)
+    delta = 2.0 * math.asinh(math.sqrt(0.5 * u))
+    t = (delta - d0) / span
+    h, dh = _ramp(t, edge)
+    th = Sw[j, 6] * h
+    if not want_grad or dh == 0.0:
+        return th, 0.0, 0.0
+    # grad theta = theta0 h' / span grad cosh(delta) / sinh(delta); near the centre (delta0 =
+    # 0, t < edge) h' / sinh(delta) = -s (delta - delta0) / (edge span sinh(delta)), and
+    # delta / sinh(delta) -> 1
+    sh = math.sqrt(u * (u + 2.0))
+    if t < edge:
+        ratio = (delta - d0) / sh if sh > 1e-12 else 1.0
+        f = -ratio / ((1.0 - edge) * edge * span * span)
+    else:
+        f = dh / (span * sh)
+    f *= Sw[j, 6]
+    # d cosh / d rho = (rho^2 - r_c^2 - z^2) / (2 r_c rho^2), d cosh / dz = z / (r_c rho),
+    # grad rho = (e - z w) / rho
+    ga = f * (rho * rho - rc2 - z * z) / (2.0 * rc * rho * rho * rho)
+    return th, ga, f * z / (rc * rho) - ga * z
+
+
+def _rotation_matrix(c: float, sn: float, w0: float, w1: float, w2: float, D: np.ndarray) -> None:
+    """D = R(theta, w) = c I + s [w]x + (1 - c) w w^T."""
+    D[0, 0] = c + (1.0 - c) * w0 * w0
+    D[0, 1] = -sn * w2 + (1.0 - c) * w0 * w1
+    D[0, 2] = sn * w1 + (1.0 - c) * w0 * w2
+    D[1, 0] = sn * w2 + (1.0 - c) * w1 * w0
+    D[1, 1] = c + (1.0 - c) * w1 * w1
+    D[1, 2] = -sn * w0 + (1.0 - c) * w1 * w2
+    D[2, 0] = -sn * w1 + (1.0 - c) * w2 * w0
+    D[2, 1] = sn * w0 + (1.0 - c) * w2 * w1
+    D[2, 2] = c + (1.0 - c) * w2 * w2
+
+
+def _add_shear(
+    r0: float,
+    r1: float,
+    r2: float,
+    w0: float,
+    w1: float,
+    w2: float,
+    g0: float,
+    g1: float,
+    g2: float,
+    D: np.ndarray,
+) -> None:
+    """D += (w x R e) (x) grad theta."""
+    _add_outer(w1 * r2 - w2 * r1, w2 * r0 - w0 * r2, w0 * r1 - w1 * r0, g0, g1, g2, D)
 
 
 def eval_points(
@@ -154,7 +233,7 @@ def eval_points(
     J: np.ndarray,
 ) -> None:
     """Positions Y (N, 3) and, when want_jac, Jacobians J (N, 3, 3) of X (N, 3):
-    affine, then the swirls Sw (n, 11), then the steps."""
+    affine, then the swirls Sw (n, 14), then the steps."""
     S = C.shape[0]
     D = np.zeros((3, 3))
     M = np.zeros((3, 3))
@@ -1266,12 +1345,18 @@ _NAMES = (
     "crossing_pair",
 )
 _HELPERS = (
+    "_add_outer",
     "_next_weights",
     "_residuals",
     "_kernel_matrix",
     "_store_step",
     "_advance",
     "_step_disp",
+    "_ramp",
+    "_rotation_matrix",
+    "_add_shear",
+    "_gaussian_angle",
+    "_hyperbolic_angle",
     "_swirl",
     "eval_rotvec",
     "sym_eigmax",

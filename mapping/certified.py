@@ -1,8 +1,14 @@
 """The certified map "cdiff": exact at the keypoints, a proven orientation-preserving
 diffeomorphism of all of R^3, with a low gradient. See `mapping/README.md`, "cdiff".
 
-    Phi = S_n o ... o S_1 o A,   A p = M p + b (det M > 0),   S_j(y) = y + d_j(y)
-    d_j(y) = sum_i W_ji exp(-|y - C_ji|^2 / (2 sigma_j^2))
+    Phi = S_n o ... o S_1 o T_m o ... o T_1 o A,   A p = M p + b (det M > 0)
+    T_k(y) = o + R(theta_k(y), w) (y - o)   (a swirl, theta_k a function of rho and z only)
+    S_j(y) = y + d_j(y),   d_j(y) = sum_i W_ji exp(-|y - C_ji|^2 / (2 sigma_j^2))
+
+A swirl turns every circle about its axis w rigidly by an angle that depends only on the
+circle (rho from the axis, z along it): det DT = 1, the inverse is the opposite swirl, and
+||DT|| <= its closed-form `swirl_gradient_bound`. The swirls undo swapped or crossing keypoint
+pairs before the steps (`_uncrossing_swirls`).
 
 Each `d_j` interpolates (a fraction t_j of) the residuals of the keypoints where they stand
 after the previous steps, and its Lipschitz constant over all of R^3 is bounded from above by
@@ -10,7 +16,7 @@ a branch and bound (`mapping._kernels_cdiff.lipschitz_bound`) to L_j < 1. Then S
 diffeomorphism (injective since |d(x) - d(y)| <= L_j |x - y| < |x - y|, onto by Banach's
 fixed point theorem, det(I + Dd) >= (1 - L_j)^3 > 0), and so is Phi, with
 
-    ||DPhi|| <= ||M|| prod(1 + L_j),   det DPhi >= det M prod (1 - L_j)^3 > 0.
+    ||DPhi|| <= ||M|| prod ||DT_k|| prod(1 + L_j),   det DPhi >= det M prod (1 - L_j)^3 > 0.
 
 The keypoints move along straight lines to their goals (the residual of every keypoint shrinks
 by the same factor 1 - t_j per step), so the fit ends with an exact step (t = 1) in a few steps.
@@ -122,22 +128,42 @@ class Certificate:
             raise MappingError(f"d: malformed cdiff certificate ({exc})") from None
 
 
-#: columns of a swirl: o (3), w (3, unit), theta0, c_rho, r0^2, c_z, c_q
-SWIRL_COLUMNS = 11
+#: columns of a swirl: o (3), w (3, unit), theta0, c_rho, r0^2, c_z, c_q, delta0, delta1, edge
+#: (the last three are the hyperbolic profile's, used when delta1 > 0; see `swirl_numpy`)
+SWIRL_COLUMNS = 14
 
 
 def as_swirls(a: Any) -> np.ndarray:
-    """Swirl parameters as a contiguous (n, 11) array; rows of 10 (maps saved before the
-    c_q column existed) get c_q = 0, the profile they were built with."""
+    """Swirl parameters as a contiguous (n, 14) array. Rows of 10 or 11 (maps saved before
+    the c_q or the hyperbolic columns existed) get zeros there: the profile they were built
+    with."""
     a = np.asarray(a, dtype=float)
     if a.size == 0:
         return np.zeros((0, SWIRL_COLUMNS))
     a = a.reshape(1, -1) if a.ndim == 1 else a.reshape(a.shape[0], -1)
-    if a.shape[1] == SWIRL_COLUMNS - 1:
-        a = np.concatenate([a, np.zeros((a.shape[0], 1))], axis=1)
+    if a.shape[1] in (10, 11):
+        a = np.concatenate([a, np.zeros((a.shape[0], SWIRL_COLUMNS - a.shape[1]))], axis=1)
     if a.shape[1] != SWIRL_COLUMNS:
         raise ValueError(f"swirls need {SWIRL_COLUMNS} columns, got {a.shape[1]}")
+    hyp = a[:, 12] > 0
+    if hyp.any():
+        h = a[hyp]
+        if not (
+            (h[:, 8] > 0).all()
+            and (h[:, 11] >= 0).all()
+            and (h[:, 12] > h[:, 11]).all()
+            and ((h[:, 13] > 0) & (h[:, 13] <= 0.5)).all()
+        ):
+            raise ValueError(
+                "hyperbolic swirls need r0^2 > 0, 0 <= delta0 < delta1 and 0 < edge <= 0.5"
+            )
     return np.ascontiguousarray(a)
+
+
+def hyperbolic_shear(sw: np.ndarray) -> float:
+    """sup rho |grad theta| of a hyperbolic swirl: theta0 / ((1 - edge) (delta1 - delta0))
+    (rho |grad delta| = 1: delta is a distance in the metric |dx| / rho)."""
+    return float(abs(sw[6]) / ((1.0 - sw[13]) * (sw[12] - sw[11])))
 
 
 def swirl_gradient_bound(sw: np.ndarray) -> float:
@@ -152,7 +178,13 @@ def swirl_gradient_bound(sw: np.ndarray) -> float:
     |c_rho + 2 c_q D| = 2 c_q |X|; then |X| (X + k) e^(-c_q X^2) <= 1 / (c_q e) + |k| /
     sqrt(2 c_q e), rho e^(-c_q X^2) <= sqrt(max(k, 0)) + (4 c_q e)^(-1/4) and |z| e^(-c_z
     z^2) <= 1 / sqrt(2 c_z e).
+
+    Hyperbolic swirls (delta1 > 0): exact, from `hyperbolic_shear`.
     """
+    if len(sw) > 12 and sw[12] > 0:
+        # J = R (I + s a b^T) with a, b orthonormal: ||J|| = s / 2 + sqrt(1 + s^2 / 4)
+        sh = hyperbolic_shear(sw)
+        return float((0.5 * sh + math.sqrt(1.0 + 0.25 * sh * sh)) * (1.0 + 1e-12))
     th0, c_rho, r02, c_z = abs(sw[6]), sw[7], sw[8], sw[9]
     c_q = sw[10] if len(sw) > 10 else 0.0
     if c_q <= 0:
@@ -174,7 +206,7 @@ def swirl_gradient_bound(sw: np.ndarray) -> float:
 def make_certificate(
     M: np.ndarray, Sw: np.ndarray, L: np.ndarray, seen: np.ndarray, rel_tol: float
 ) -> Certificate:
-    """The certificate of `y -> M y + b`, swirls Sw (n, 11), then steps with Lipschitz bounds
+    """The certificate of `y -> M y + b`, swirls Sw (n, 14), then steps with Lipschitz bounds
     L (S,)."""
     sv = np.linalg.svd(M, compute_uv=False)
     det = float(np.linalg.det(M))
@@ -206,8 +238,14 @@ def swirl_numpy(
     E = Y - o
     z = E @ w
     rho2 = np.einsum("nj,nj->n", E, E) - z * z
-    dl = rho2 - r02
-    th = th0 * np.exp(-c2s * dl - cq * dl * dl - cz * z * z)
+    if len(sw) > 12 and sw[12] > 0:
+        th, grad = _hyperbolic_angle(E, z, rho2, sw, J is not None)
+    else:
+        dl = rho2 - r02
+        th = th0 * np.exp(-c2s * dl - cq * dl * dl - cz * z * z)
+        if J is not None:
+            ar = (c2s + 2.0 * cq * dl)[:, None]
+            grad = -2.0 * th[:, None] * (ar * E + (cz - ar) * z[:, None] * w)
     c, s = np.cos(th)[:, None], np.sin(th)[:, None]
     RE = c * E + s * _cross(w, E) + (1 - c) * (E @ w)[:, None] * w
     if J is not None:
@@ -217,11 +255,59 @@ def swirl_numpy(
             + (1 - c)[..., None] * np.outer(w, w)
         )
         U = _cross(w, RE)
-        ar = (c2s + 2.0 * cq * dl)[:, None]
-        grad = -2.0 * th[:, None] * (ar * E + (cz - ar) * z[:, None] * w)
         D = R + U[:, :, None] * grad[:, None, :]
         J = D @ J
     return o + RE, J
+
+
+def ramp_numpy(t: np.ndarray, edge: float) -> tuple[np.ndarray, np.ndarray]:
+    """The hyperbolic profile h(t) and h'(t) (reference of `_kernels_cdiff._ramp`): 1 for
+    t <= 0, 0 for t >= 1, slope -1 / (1 - edge) between, with quadratic ends of width edge."""
+    s = 1.0 / (1.0 - edge)
+    u = 1.0 - t
+    h = np.select(
+        [t <= 0, t < edge, t <= 1 - edge, t < 1],
+        [1.0, 1.0 - 0.5 * s * t * t / edge, 1.0 - s * (t - 0.5 * edge), 0.5 * s * u * u / edge],
+        0.0,
+    )
+    dh = np.select(
+        [t <= 0, t < edge, t <= 1 - edge, t < 1], [0.0, -s * t / edge, -s, -s * u / edge], 0.0
+    )
+    return h, dh
+
+
+def _hyperbolic_angle(
+    E: np.ndarray, z: np.ndarray, rho2: np.ndarray, sw: np.ndarray, want_grad: bool
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """theta (N,) and grad theta (N, 3) of a hyperbolic swirl at E = y - o (N, 3):
+    theta = theta0 h((delta - delta0) / (delta1 - delta0)), delta the distance of (rho, z)
+    from (r_c, 0) in the metric |dx| / rho, cosh delta = (|e|^2 + r_c^2) / (2 r_c rho)."""
+    w, th0, rc2, d0, d1, edge = sw[3:6], sw[6], sw[8], sw[11], sw[12], sw[13]
+    rc = math.sqrt(rc2)
+    span = d1 - d0
+    rho = np.sqrt(np.maximum(rho2, 0.0))
+    on = rho > 1e-12 * rc
+    rs = np.where(on, rho, 1.0)
+    u = ((rs - rc) ** 2 + z * z) / (2.0 * rc * rs)
+    delta = 2.0 * np.arcsinh(np.sqrt(0.5 * u))
+    sh = np.sqrt(u * (u + 2.0))
+    t = np.where(on, (delta - d0) / span, 1.0)
+    h, dh = ramp_numpy(t, edge)
+    th = th0 * h
+    if not want_grad:
+        return th, None
+    # grad theta = theta0 h' / span grad cosh(delta) / sinh(delta); near the centre
+    # h' / sinh(delta) = -s (delta - delta0) / (edge span sinh(delta)), delta / sinh -> 1
+    ratio = np.where(sh > 1e-12, (delta - d0) / np.where(sh > 1e-12, sh, 1.0), 1.0)
+    f = np.where(
+        t < edge,
+        -ratio / ((1.0 - edge) * edge * span * span),
+        dh / (span * np.where(sh > 0, sh, 1.0)),
+    )
+    f = np.where(dh != 0.0, f * th0, 0.0)
+    a = f * (rs * rs - rc2 - z * z) / (2.0 * rc * rs**3)
+    bz = f * z / (rc * rs) - a * z
+    return th, a[:, None] * E + bz[:, None] * w
 
 
 def position_numpy(
@@ -491,6 +577,11 @@ class CertifiedMap(Map):
             and np.isfinite(m.Sw).all()
             and len(cert.swirl_gradient_bounds) == m.Sw.shape[0]
             and len(cert.step_lipschitz) == m.n_steps
+            # the swirls' bounds are closed forms of their parameters: they must agree
+            and all(
+                math.isclose(b, swirl_gradient_bound(sw), rel_tol=1e-9)
+                for b, sw in zip(cert.swirl_gradient_bounds, m.Sw, strict=True)
+            )
         ):
             raise MappingError("d: the cdiff certificate or parameters are invalid")
         return m
@@ -547,6 +638,41 @@ def _trimmed_rigid(P: np.ndarray, G: np.ndarray, drop: int = 2) -> tuple[np.ndar
         keep = np.sort(np.argsort(r)[: P.shape[0] - drop])
         M, b = _similarity(P[keep], G[keep], scale=False)
     return M, b
+
+
+#: the most keypoints for which every swap hypothesis is fitted (K (K - 1) / 2 rigid fits)
+_SWAP_MAX_K = 16
+#: a swap hypothesis is used when it leaves at most this fraction of the rigid fit's residual
+_SWAP_GAIN = 0.5
+
+
+def _swap_rigid(P: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, int] | None:
+    """The rigid motion that best explains G as P with two keypoints swapped: for every pair
+    (i, j), the least-squares rotation and shift of P onto G with G_i and G_j exchanged; the
+    pair with the lowest residual, (M, b, i, j). None when K is outside 5.._SWAP_MAX_K or
+    no swap halves the squared residual of the plain rigid fit (nothing looks swapped)."""
+    K = P.shape[0]
+    if not 5 <= K <= _SWAP_MAX_K:
+        return None
+    # pair 0 is (0, 0): no swap
+    I, J = (np.concatenate([[0], ix]) for ix in np.triu_indices(K, 1))
+    n = len(I)
+    Gs = np.broadcast_to(G, (n, K, 3)).copy()
+    r = np.arange(n)
+    Gs[r, I], Gs[r, J] = G[J], G[I]
+    mp = P.mean(0)
+    X = P - mp
+    mg = G.mean(0)  # a swap leaves the centroid as it is
+    H = np.einsum("nka,kb->nab", Gs - mg, X)  # (n, 3, 3)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.where(np.linalg.det(U @ Vt) < 0, -1.0, 1.0)
+    U[:, :, 2] *= d[:, None]
+    R = U @ Vt  # (n, 3, 3)
+    res = ((np.einsum("nab,kb->nka", R, X) + mg - Gs) ** 2).sum((1, 2))
+    k = 1 + int(np.argmin(res[1:]))
+    if not res[k] < _SWAP_GAIN * res[0]:
+        return None
+    return R[k], mg - R[k] @ mp, int(I[k]), int(J[k])
 
 
 def _least_squares_affine(P: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -735,10 +861,10 @@ def _build(
 
 
 def _swirl_axes(
-    Q: np.ndarray, G: np.ndarray, i: int, j: int
+    Q: np.ndarray, G: np.ndarray, i: int, j: int, n_psi: int = 12
 ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, np.ndarray] | None:
     """The rotations about the midpoint o of keypoints i and j that turn their difference onto
-    their goals' difference, over the free turn psi about the difference (12 values):
+    their goals' difference, over the free turn psi about the difference (n_psi values):
     (o (3,), unit difference (3,), half distance r0, unit axes (P, 3), angles (P,)), or None
     when the keypoints coincide or no turn is needed."""
     u = Q[i] - Q[j]
@@ -750,7 +876,7 @@ def _swirl_axes(
     # q = q_min (x) (cos(psi / 2), sin(psi / 2) uh) written out (quat.mul), as rotation
     # vectors (quat.to_rotvec: the representative with w >= 0)
     a0, av = q_min[0], q_min[1:]
-    c, s = _PSI_COS, _PSI_SIN
+    c, s = (_PSI_COS, _PSI_SIN) if n_psi == 12 else _psi_table(n_psi)
     qw = a0 * c - (av @ uh) * s
     qv = np.outer(s, a0 * uh + _cross(av, uh)) + np.outer(c, av)
     qv *= np.where(qw < 0.0, -1.0, 1.0)[:, None]
@@ -768,6 +894,72 @@ def _swirl_axes(
 
 _PSI = np.linspace(0.0, 2 * np.pi, 12, endpoint=False)
 _PSI_COS, _PSI_SIN = np.cos(0.5 * _PSI), np.sin(0.5 * _PSI)
+
+
+def _psi_table(n: int) -> tuple[np.ndarray, np.ndarray]:
+    psi = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    return np.cos(0.5 * psi), np.sin(0.5 * psi)
+
+
+#: turns psi tried for hyperbolic swirls (cheap to score: distances only)
+_HYP_PSI = 48
+#: the hyperbolic profile's quadratic ends, as a fraction of its ramp (slope 1 / (1 - edge))
+_HYP_EDGE = 0.05
+#: the widest hyperbolic ramp (delta1 - delta0) when no other keypoint limits it
+_HYP_MAX_SPAN = 4.0
+
+
+def _hyperbolic_swirl(
+    Q: np.ndarray, G: np.ndarray, i: int, j: int
+) -> tuple[np.ndarray, float] | None:
+    """The hyperbolic swirl about the midpoint of keypoints i and j that turns their
+    difference onto their goals' difference, and its predicted gradient.
+
+    theta = theta0 on the hyperbolic disc (in the half-plane (rho, z) with the metric
+    |dx| / rho) through both keypoints and falls linearly in hyperbolic distance to 0 at the
+    nearest other keypoint, which stays where it is: the shear rho |grad theta| is then the
+    constant theta0 / ((1 - edge) (delta1 - delta0)), the least any profile of this family can
+    have (rho |grad delta| = 1), and the closest other keypoint in that metric sets it. Near
+    the axis the metric is long, so an axis through (or near) other keypoints lets the ramp
+    be wide. Over the turn psi about the difference (`_HYP_PSI` values), the candidate with
+    the lowest predicted gradient (its exact sup ||J|| times the Lipschitz lower bound of what
+    remains) is taken; None when no turn keeps the other keypoints off its disc.
+    """
+    axes = _swirl_axes(Q, G, i, j, _HYP_PSI)
+    if axes is None:
+        return None
+    o, uh, r0, w, ang = axes
+    zi = r0 * (w @ uh)  # (P,) the keypoints' height along each axis (+-)
+    rc2 = np.maximum(r0 * r0 - zi * zi, 1e-12 * r0 * r0)  # (P,) their distance^2 from it
+    rc = np.sqrt(rc2)
+    # delta0: the keypoints' distance from the disc's centre (rc, 0)
+    d0 = 2.0 * np.arcsinh(np.sqrt(0.25 * zi * zi / rc2))
+    others = np.array([k for k in range(Q.shape[0]) if k not in (i, j)], dtype=int)
+    if others.size:
+        E = Q[others] - o  # (M, 3)
+        z = E @ w.T  # (M, P)
+        rho = np.sqrt(np.maximum((E * E).sum(1)[:, None] - z * z, 0.0))
+        u = ((rho - rc) ** 2 + z * z) / (2.0 * rc * np.maximum(rho, 1e-300))
+        d1 = np.minimum(2.0 * np.arcsinh(np.sqrt(0.5 * u)).min(0), d0 + _HYP_MAX_SPAN)
+    else:
+        d1 = d0 + _HYP_MAX_SPAN
+    ok = d1 > d0 + 1e-3
+    if not ok.any():
+        return None
+    sh = np.abs(ang) / ((1.0 - _HYP_EDGE) * np.where(ok, d1 - d0, 1.0))
+    g = 0.5 * sh + np.sqrt(1.0 + 0.25 * sh * sh)
+    # what remains: keypoints i and j turned rigidly, the others unmoved
+    Y = np.broadcast_to(Q, (len(ang), *Q.shape)).copy()
+    for k in (i, j):
+        e = Q[k] - o
+        c, sn = np.cos(ang)[:, None], np.sin(ang)[:, None]
+        Y[:, k] = o + c * e + sn * _cross(w, e) + (1 - c) * (w @ e)[:, None] * w
+    score = np.where(ok, g * _frame_rest(Y, G), np.inf)
+    n = int(np.argmin(score))
+    sw = np.zeros(SWIRL_COLUMNS)
+    sw[:3], sw[3:6], sw[6], sw[8] = o, w[n], ang[n], rc2[n]
+    sw[11], sw[12], sw[13] = d0[n], d1[n], _HYP_EDGE
+    return sw, float(score[n])
 
 
 def _best_swirl(Q: np.ndarray, G: np.ndarray, i: int, j: int) -> np.ndarray | None:
@@ -795,7 +987,7 @@ def _best_swirl(Q: np.ndarray, G: np.ndarray, i: int, j: int) -> np.ndarray | No
     RE = c * E + sn * wx + (1 - c) * z[..., None] * wv
     cost = ((G - o - RE) ** 2).sum((-1, -2))  # (P, Wd, Z)
     a, b, k = np.unravel_index(np.argmin(cost), cost.shape)
-    return np.concatenate([o, w[a], [th0[a], c2s[b], r0 * r0, cz[b, k], 0.0]])
+    return np.concatenate([o, w[a], [th0[a], c2s[b], r0 * r0, cz[b, k], 0.0, 0.0, 0.0, 0.0]])
 
 
 #: ring swirls: radial and axial Gaussian widths tried, in units of the swirl's radius
@@ -896,6 +1088,14 @@ def _ring_scores_numpy(Q: np.ndarray, G: np.ndarray, rc: Mapping[str, Any]) -> n
 
 
 def _ring_swirl(Q: np.ndarray, G: np.ndarray, i: int, j: int) -> np.ndarray | None:
+    """The ring swirl of `_ring_swirl_scored`, without its score."""
+    out = _ring_swirl_scored(Q, G, i, j)
+    return None if out is None else out[0]
+
+
+def _ring_swirl_scored(
+    Q: np.ndarray, G: np.ndarray, i: int, j: int
+) -> tuple[np.ndarray, float] | None:
     """The ring swirl about the midpoint of keypoints i and j that turns their difference onto
     their goals' difference: theta is largest on the circle through both keypoints (flat
     there) and falls off in rho^2 and z (`swirl_numpy`, c_q > 0), so the keypoints turn
@@ -911,13 +1111,14 @@ def _ring_swirl(Q: np.ndarray, G: np.ndarray, i: int, j: int) -> np.ndarray | No
         th0 = rc["th0"]
         score = _ring_scores_numpy(Q, G, rc)
         n = np.unravel_index(np.argmin(score), score.shape)
-        return np.concatenate(
+        sw = np.concatenate(
             [
                 rc["o"],
                 rc["w"][n[0]],
-                [th0[n], rc["c_rho"][n], rc["r02"][n], rc["c_z"][n], rc["c_q"][n]],
+                [th0[n], rc["c_rho"][n], rc["r02"][n], rc["c_z"][n], rc["c_q"][n], 0, 0, 0],
             ]
         )
+        return sw, float(score[n])
     # compiled: the same candidates and scores, in two calls
     axes = _swirl_axes(Q, G, i, j)
     if axes is None:
@@ -929,7 +1130,8 @@ def _ring_swirl(Q: np.ndarray, G: np.ndarray, i: int, j: int) -> np.ndarray | No
     score = np.empty(prm.shape[0])
     kern["ring_scores"](Q, G, o, w, *prm.T.copy(), r0, score)
     n = int(np.argmin(score))
-    return np.concatenate([o, w[n // (prm.shape[0] // len(ang))], prm[n]])
+    sw = np.concatenate([o, w[n // (prm.shape[0] // len(ang))], prm[n], np.zeros(3)])
+    return sw, float(score[n])
 
 
 _RING_WIDTHS_A = np.asarray(_RING_WIDTHS, dtype=float)
@@ -948,26 +1150,30 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     )
 
 
-def _uncrossing_swirls(Q: np.ndarray, G: np.ndarray, max_swirls: int = 3) -> np.ndarray:
-    """Swirls (n, 11) that keep keypoints from (nearly) colliding on their way to the goals.
+def _uncrossing_swirls(
+    Q: np.ndarray, G: np.ndarray, max_swirls: int = 3, first: tuple[int, int] | None = None
+) -> np.ndarray:
+    """Swirls (n, 14) that keep keypoints from (nearly) colliding on their way to the goals.
 
     The steps move every keypoint along the straight line to its goal; when two lines nearly
     meet at the same time (two keypoints swapped, or turned about each other), the map must
     squeeze them past each other: steep. Before the steps, a swirl about the midpoint of the
-    worst such pair turns the circle through both keypoints (radius r0 about an axis w
-    through the midpoint) by the rotation that aligns their difference with their goals'
-    difference; every circle about the axis turns rigidly, by theta0 exp(-c_rho (rho^2 -
-    r0^2) - c_z z^2) (rho from the axis, z along it), so det J = 1 and the inverse is the
-    opposite swirl (see `_best_swirl` for the axis, c_rho and c_z). Up to max_swirls pairs,
-    worst first.
+    worst such pair (or of `first`, a known swapped pair) turns the circle through both
+    keypoints (about an axis w through the midpoint) by the rotation that aligns their
+    difference with their goals' difference; every circle about the axis turns rigidly, so
+    det J = 1 and the inverse is the opposite swirl. K >= _HYP_MIN_K: the hyperbolic swirl
+    (`_hyperbolic_swirl`; the ring swirl `_ring_swirl` when none fits); fewer keypoints: the
+    least-squares axis-Gaussian swirl (`_best_swirl`). Up to max_swirls pairs, worst first.
     """
     out = []
     fast = _kernels.enabled()
     if fast:
         kern = _kc.kernels()
         G = np.ascontiguousarray(G)
-    for _ in range(max_swirls):
-        if fast:
+    for n_round in range(max_swirls):
+        if n_round == 0 and first is not None:
+            i, j = first
+        elif fast:
             i, j, sev_ij = kern["crossing_pair"](np.ascontiguousarray(Q), G)
             if sev_ij >= _CROSSING:
                 break
@@ -976,12 +1182,29 @@ def _uncrossing_swirls(Q: np.ndarray, G: np.ndarray, max_swirls: int = 3) -> np.
             if _crossing_severity(Q, G)[i, j] >= _CROSSING:
                 break
         # K <= 4 (Simulation 2): the least-squares swirl, which the benchmarks favour there
-        sw = (_ring_swirl if Q.shape[0] >= 5 else _best_swirl)(Q, G, i, j)
+        if Q.shape[0] >= _HYP_MIN_K:
+            sw = _ring_or_hyperbolic(Q, G, i, j)
+        else:
+            sw = _best_swirl(Q, G, i, j)
         if sw is None:
             break
         Q = _apply_swirls(Q, sw[None, :])
         out.append(sw)
     return as_swirls(np.array(out))
+
+
+#: the swirl family `_uncrossing_swirls` uses for K >= _HYP_MIN_K: "hyperbolic" (the ring
+#: swirl only when no hyperbolic one fits) or "ring" (the previous default, for comparison)
+_FAMILY = "hyperbolic"
+_HYP_MIN_K = 4
+
+
+def _ring_or_hyperbolic(Q: np.ndarray, G: np.ndarray, i: int, j: int) -> np.ndarray | None:
+    if _FAMILY == "hyperbolic":
+        hyp = _hyperbolic_swirl(Q, G, i, j)
+        if hyp is not None:
+            return hyp[0]
+    return _ring_swirl(Q, G, i, j)
 
 
 def _crossing_severity(Q: np.ndarray, G: np.ndarray) -> np.ndarray:
@@ -1006,7 +1229,7 @@ def _crossing_pair_numpy(Q: np.ndarray, G: np.ndarray) -> tuple[int, int]:
 
 
 def _apply_swirls(Q: np.ndarray, Sw: np.ndarray) -> np.ndarray:
-    """The points Q (N, 3) moved by the swirls Sw (n, 11), in order."""
+    """The points Q (N, 3) moved by the swirls Sw (n, 14), in order."""
     if not _kernels.enabled():
         for sw in Sw:
             Q = swirl_numpy(Q, None, sw)[0]
@@ -1181,16 +1404,22 @@ def fit_cdiff(
     elif P.shape[0] > 10 and len(widths) > 1:
         # many keypoints: wide kernels are ill-conditioned and never won in the benchmarks
         widths = tuple(w for w in widths if w <= 1.0)
-    if P.shape[0] >= 5 and affine == "auto":
+    swap = _swap_rigid(P, G) if affine == "auto" else None
+    if swap is not None:
+        # two keypoints look swapped: the rigid motion of that hypothesis, whose first swirl
+        # undoes the swap
+        affines.append(("swap", swap[:2]))
+    elif P.shape[0] >= 5 and affine == "auto":
         # a trimmed rigid fit (without the two keypoints that fit worst, e.g. a swapped pair)
         # lets the swirl undo the swap alone instead of a least-squares compromise
         affines.append(("trimmed", _trimmed_rigid(P, G)))
-    # frames: the affine part, with or without the uncrossing swirls (the trimmed rigid fit only
-    # with them), each fitted with every width
+    # frames: the affine part, with or without the uncrossing swirls (the trimmed and the swap
+    # frames only with them), each fitted with every width
     frames = []
     for name, (M0, b0) in affines:
-        Sw = _uncrossing_swirls(P @ M0.T + b0, G) if P.shape[0] >= 3 else None
-        if name != "trimmed":
+        first = swap[2:] if name == "swap" and swap is not None else None
+        Sw = _uncrossing_swirls(P @ M0.T + b0, G, first=first) if P.shape[0] >= 3 else None
+        if name not in ("trimmed", "swap"):
             frames.append((name, (M0, b0, np.zeros((0, SWIRL_COLUMNS)))))
         if Sw is not None and Sw.shape[0]:
             frames.append((name + "+swirl", (M0, b0, Sw)))

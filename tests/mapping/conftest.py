@@ -2,8 +2,15 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import pytest
+
+import mapping
+
+if TYPE_CHECKING:
+    from mapping.certified import CertifiedMap
 
 #: Experiment 1 of the paper (Table II): right arm and left arm targets [m]
 EXP1_RIGHT = np.array(
@@ -36,3 +43,23 @@ def layout():
 @pytest.fixture(scope="session")
 def quats():
     return random_quats(7)
+
+
+def swirl_map(sw: np.ndarray, X: np.ndarray, Y: np.ndarray) -> CertifiedMap:
+    """A certified map made of the one swirl sw (10, 11 or 14 columns) alone (src/dst: X[:4]
+    -> Y[:4])."""
+    from mapping.certified import CertifiedMap
+
+    return CertifiedMap(
+        method="cdiff",
+        src=X[:4],
+        dst=Y[:4],
+        report=mapping.FitReport("cdiff", 0.0, 0.0, (), 0, True, 0.0),
+        M=np.eye(3),
+        b=np.zeros(3),
+        C=np.zeros((0, 4, 3)),
+        W=np.zeros((0, 4, 3)),
+        sigma=np.zeros(0),
+        orientation=None,
+        swirls=sw[None],
+    )

@@ -13,6 +13,7 @@ import mapping
 from mapping import _kernels, quat
 from mapping import _kernels_cdiff as kc
 from mapping.certified import Certificate, CertifiedMap, fit_cdiff, position_numpy
+from tests.mapping.conftest import swirl_map
 
 HYP = settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -433,19 +434,7 @@ def test_ring_swirl_is_volume_preserving_and_within_its_bound(seed: int) -> None
         fd = (swirl_numpy(X + e, None, sw)[0] - swirl_numpy(X - e, None, sw)[0]) / (2 * h)
         np.testing.assert_allclose(J[:, :, a], fd, atol=1e-5 * max(1.0, np.abs(J).max()))
     # the compiled kernel agrees with the numpy reference; the inverse turns back
-    m = CertifiedMap(
-        method="cdiff",
-        src=X[:4],
-        dst=Y[:4],
-        report=mapping.FitReport("cdiff", 0.0, 0.0, (), 0, True, 0.0),
-        M=np.eye(3),
-        b=np.zeros(3),
-        C=np.zeros((0, 4, 3)),
-        W=np.zeros((0, 4, 3)),
-        sigma=np.zeros(0),
-        orientation=None,
-        swirls=sw[None],
-    )
+    m = swirl_map(sw, X, Y)
     np.testing.assert_allclose(m.position(X), Y, rtol=0, atol=1e-12)
     np.testing.assert_allclose(m.jacobian(X), J, rtol=0, atol=1e-12)
     np.testing.assert_allclose(m.inverse_position(Y[:200]), X[:200], atol=1e-9)
@@ -465,8 +454,9 @@ def test_ring_swirl_turns_the_pair_onto_its_goals() -> None:
     np.testing.assert_allclose(Y[1] - Y[4], G[1] - G[4], atol=1e-9)
 
 
-def test_old_ten_column_swirls_load_with_their_profile() -> None:
-    from mapping.certified import as_swirls, swirl_gradient_bound
+@pytest.mark.parametrize("columns", [10, 11])
+def test_old_swirl_rows_load_with_their_profile(columns: int) -> None:
+    from mapping.certified import _best_swirl, as_swirls, swirl_gradient_bound
 
     rng = np.random.default_rng(5)
     src = np.array(
@@ -476,16 +466,35 @@ def test_old_ten_column_swirls_load_with_their_profile() -> None:
     dst[[0, 1]] = dst[[1, 0]]
     m = fit_cdiff(src + rng.normal(0, 1e-3, src.shape), dst)
     d = m.to_dict()
-    old = as_swirls(d["params"]["swirls"]).copy()
-    old[:, 10] = 0.0  # an axis-Gaussian swirl, as saved before the c_q column
-    d["params"]["swirls"] = old[:, :10].tolist()
-    d["params"]["certificate"]["swirl_gradient_bounds"] = [swirl_gradient_bound(s) for s in old]
+    # rows as saved before the c_q column (10: an axis-Gaussian swirl) or before the
+    # hyperbolic columns (11: a ring swirl)
+    sw = _best_swirl(src, dst, 0, 1) if columns == 10 else _ring_swirl_params(rng)
+    assert sw is not None
+    row = sw[:columns]
+    d["params"]["swirls"] = [row.tolist()]
+    d["params"]["certificate"]["swirl_gradient_bounds"] = [swirl_gradient_bound(row)]
     r = mapping.from_dict(json.loads(json.dumps(d)))
-    assert r.Sw.shape[1] == 11 and (r.Sw[:, 10] == 0).all()
+    assert r.Sw.shape == (1, 14)
+    np.testing.assert_array_equal(r.Sw[0, :columns], row)
+    assert (r.Sw[0, columns:] == 0).all()
+    np.testing.assert_array_equal(as_swirls(row[None]), r.Sw)
     X = _grid(src.min(0) - 0.1, src.max(0) + 0.1, 6)
     Y, J = r.reference(X)
     np.testing.assert_allclose(r.position(X), Y, rtol=0, atol=1e-12)
     np.testing.assert_allclose(r.jacobian(X), J, rtol=0, atol=1e-12)
+
+
+def test_a_certificate_that_does_not_match_its_swirls_is_refused() -> None:
+    src = np.array(
+        [[0.2, 0.2, 0.2], [0.4, 0.2, 0.2], [0.3, 0.4, 0.2], [0.3, 0.3, 0.4], [0.5, 0.5, 0.5]]
+    )
+    dst = src.copy()
+    dst[[0, 1]] = dst[[1, 0]]
+    d = fit_cdiff(src, dst).to_dict()
+    assert d["params"]["swirls"]
+    d["params"]["swirls"][0][6] *= 3.0  # a steeper turn than the certificate says
+    with pytest.raises(mapping.MappingError, match="certificate"):
+        mapping.from_dict(d)
 
 
 def test_trimmed_rigid_ignores_a_swapped_pair() -> None:
