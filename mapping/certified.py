@@ -641,7 +641,7 @@ def _trimmed_rigid(P: np.ndarray, G: np.ndarray, drop: int = 2) -> tuple[np.ndar
 
 
 #: the most keypoints for which every swap hypothesis is fitted (K (K - 1) / 2 rigid fits)
-_SWAP_MAX_K = 16
+_SWAP_MAX_K = 32
 #: a swap hypothesis is used when it leaves at most this fraction of the rigid fit's residual
 _SWAP_GAIN = 0.5
 

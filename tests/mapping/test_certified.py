@@ -101,6 +101,23 @@ def test_certificate_holds_on_a_dense_grid(seed: int, K: int, spread: float) -> 
 
 
 @HYP
+@given(seed=st.integers(0, 2**31 - 1), K=st.integers(4, 12), noise=st.floats(0.0, 0.02))
+def test_certificate_holds_for_swapped_keypoints(seed: int, K: int, noise: float) -> None:
+    # swaps are what the (hyperbolic) swirls are for: random layouts rarely have one
+    rng = np.random.default_rng(seed)
+    src = rng.uniform(0.1, 0.6, (K, 3))
+    if min(np.linalg.norm(src[i] - src[j]) for i in range(K) for j in range(i)) < 0.02:
+        return  # nearly coincident: covered by its own test
+    R = quat.rotvec_matrix(rng.normal(0.0, 0.3, 3))
+    dst = (src - 0.35) @ R.T + 0.35 + rng.normal(0.0, noise + 1e-12, (K, 3))
+    a, b = rng.choice(K, size=2, replace=False)
+    dst[[a, b]] = dst[[b, a]]
+    m = fit_cdiff(src, dst)
+    assert m.report.error_max_m <= 1e-4
+    _check_certificate(m, _grid(src.min(0) - 0.1, src.max(0) + 0.1, 14))
+
+
+@HYP
 @given(seed=st.integers(0, 2**31 - 1), K=st.integers(1, 12), sigma=st.floats(0.02, 0.3))
 def test_lipschitz_bound_is_an_upper_bound(seed: int, K: int, sigma: float) -> None:
     rng = np.random.default_rng(seed)
@@ -144,7 +161,7 @@ def test_swapped_keypoints_get_an_uncrossing_swirl() -> None:
         assert m.report.error_max_m <= 1e-4
         q = mapping.quality(m, e.lo, e.hi, spacing=0.04)
         assert q.min_det > 0 and not q.folds
-        assert q.gradient_ratio < 8.0  # kswap median ~3.1 (see mapping/README.md)
+        assert q.gradient_ratio < 4.0  # kswap median ~1.9 (see mapping/README.md)
     # a pure swap of two keypoints among fixed ones needs the swirl
     src = np.array(
         [[0.2, 0.2, 0.2], [0.4, 0.2, 0.2], [0.3, 0.4, 0.2], [0.3, 0.3, 0.4], [0.5, 0.5, 0.5]]
