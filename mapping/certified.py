@@ -907,6 +907,8 @@ _HYP_PSI = 48
 _HYP_EDGE = 0.05
 #: the widest hyperbolic ramp (delta1 - delta0) when no other keypoint limits it
 _HYP_MAX_SPAN = 4.0
+#: the farthest a hyperbolic swirl reaches from its axis, in units of the keypoints' extent
+_HYP_REACH = 1.5
 
 
 def _hyperbolic_swirl(
@@ -934,15 +936,17 @@ def _hyperbolic_swirl(
     rc = np.sqrt(rc2)
     # delta0: the keypoints' distance from the disc's centre (rc, 0)
     d0 = 2.0 * np.arcsinh(np.sqrt(0.25 * zi * zi / rc2))
+    # the disc reaches rho = r_c e^delta1 from the axis: keep it within _HYP_REACH times the
+    # keypoints' extent, so what lies far from every keypoint is left to the affine part
+    ext = float(np.sqrt(((Q.max(0) - Q.min(0)) ** 2).sum()))
+    d1 = np.minimum(d0 + _HYP_MAX_SPAN, np.log(np.maximum(_HYP_REACH * ext / rc, 1.0)))
     others = np.array([k for k in range(Q.shape[0]) if k not in (i, j)], dtype=int)
     if others.size:
         E = Q[others] - o  # (M, 3)
         z = E @ w.T  # (M, P)
         rho = np.sqrt(np.maximum((E * E).sum(1)[:, None] - z * z, 0.0))
         u = ((rho - rc) ** 2 + z * z) / (2.0 * rc * np.maximum(rho, 1e-300))
-        d1 = np.minimum(2.0 * np.arcsinh(np.sqrt(0.5 * u)).min(0), d0 + _HYP_MAX_SPAN)
-    else:
-        d1 = d0 + _HYP_MAX_SPAN
+        d1 = np.minimum(2.0 * np.arcsinh(np.sqrt(0.5 * u)).min(0), d1)
     ok = d1 > d0 + 1e-3
     if not ok.any():
         return None

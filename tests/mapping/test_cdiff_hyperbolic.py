@@ -193,3 +193,27 @@ def test_malformed_hyperbolic_swirls_are_refused() -> None:
     d["params"]["swirls"][hyp[0]][13] = 0.9
     with pytest.raises(mapping.MappingError, match="swirls"):
         mapping.from_dict(json.loads(json.dumps(d)))
+
+
+def test_a_hyperbolic_swirl_stays_near_the_keypoints() -> None:
+    # a close pair, its neighbours far along the axis: the keypoints alone would allow a
+    # ramp 4 wide (a disc reaching ~55 r_c); the reach cap keeps it within 1.5 x their extent
+    Q = np.array([[0.30, 0.30, 0.30], [0.40, 0.30, 0.30], [0.35, 0.30, 0.60], [0.35, 0.30, 0.00]])
+    G = Q.copy()
+    G[[0, 1]] = G[[1, 0]]
+    out = cd._hyperbolic_swirl(Q, G, 0, 1)
+    assert out is not None
+    sw = out[0]
+    ext = float(np.linalg.norm(Q.max(0) - Q.min(0)))
+    rc = math.sqrt(sw[8])
+    assert rc * math.exp(sw[12]) <= cd._HYP_REACH * ext * (1 + 1e-12)
+    np.testing.assert_allclose(cd.swirl_numpy(Q, None, sw)[0], G, rtol=0, atol=1e-12)
+    # beyond the reach nothing moves
+    rng = np.random.default_rng(0)
+    X = _points_at(sw, rng.uniform(sw[12], sw[12] + 3.0, 500), rng)
+    np.testing.assert_allclose(cd.swirl_numpy(X, None, sw)[0], X, rtol=0, atol=1e-15)
+    # the disc lies within |y - o| <= r_c e^delta1 (<= 1.5 x the extent): outside, nothing moves
+    d = rng.normal(size=(500, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    far = sw[:3] + d * rc * math.exp(sw[12]) * rng.uniform(1.0 + 1e-9, 3.0, (500, 1))
+    np.testing.assert_allclose(cd.swirl_numpy(far, None, sw)[0], far, rtol=0, atol=1e-14)
