@@ -909,6 +909,10 @@ _HYP_EDGE = 0.05
 _HYP_MAX_SPAN = 4.0
 #: the farthest a hyperbolic swirl reaches from its axis, in units of the keypoints' extent
 _HYP_REACH = 1.5
+#: the swirl family `_uncrossing_swirls` uses for K >= _HYP_MIN_K: "hyperbolic" (the ring
+#: swirl only when no hyperbolic one fits) or "ring" (the previous default, for comparison)
+_FAMILY = "hyperbolic"
+_HYP_MIN_K = 4
 
 
 def _hyperbolic_swirl(
@@ -964,6 +968,14 @@ def _hyperbolic_swirl(
     sw[:3], sw[3:6], sw[6], sw[8] = o, w[n], ang[n], rc2[n]
     sw[11], sw[12], sw[13] = d0[n], d1[n], _HYP_EDGE
     return sw, float(score[n])
+
+
+def _ring_or_hyperbolic(Q: np.ndarray, G: np.ndarray, i: int, j: int) -> np.ndarray | None:
+    if _FAMILY == "hyperbolic":
+        hyp = _hyperbolic_swirl(Q, G, i, j)
+        if hyp is not None:
+            return hyp[0]
+    return _ring_swirl(Q, G, i, j)
 
 
 def _best_swirl(Q: np.ndarray, G: np.ndarray, i: int, j: int) -> np.ndarray | None:
@@ -1092,14 +1104,6 @@ def _ring_scores_numpy(Q: np.ndarray, G: np.ndarray, rc: Mapping[str, Any]) -> n
 
 
 def _ring_swirl(Q: np.ndarray, G: np.ndarray, i: int, j: int) -> np.ndarray | None:
-    """The ring swirl of `_ring_swirl_scored`, without its score."""
-    out = _ring_swirl_scored(Q, G, i, j)
-    return None if out is None else out[0]
-
-
-def _ring_swirl_scored(
-    Q: np.ndarray, G: np.ndarray, i: int, j: int
-) -> tuple[np.ndarray, float] | None:
     """The ring swirl about the midpoint of keypoints i and j that turns their difference onto
     their goals' difference: theta is largest on the circle through both keypoints (flat
     there) and falls off in rho^2 and z (`swirl_numpy`, c_q > 0), so the keypoints turn
@@ -1115,14 +1119,13 @@ def _ring_swirl_scored(
         th0 = rc["th0"]
         score = _ring_scores_numpy(Q, G, rc)
         n = np.unravel_index(np.argmin(score), score.shape)
-        sw = np.concatenate(
+        return np.concatenate(
             [
                 rc["o"],
                 rc["w"][n[0]],
                 [th0[n], rc["c_rho"][n], rc["r02"][n], rc["c_z"][n], rc["c_q"][n], 0, 0, 0],
             ]
         )
-        return sw, float(score[n])
     # compiled: the same candidates and scores, in two calls
     axes = _swirl_axes(Q, G, i, j)
     if axes is None:
@@ -1134,8 +1137,7 @@ def _ring_swirl_scored(
     score = np.empty(prm.shape[0])
     kern["ring_scores"](Q, G, o, w, *prm.T.copy(), r0, score)
     n = int(np.argmin(score))
-    sw = np.concatenate([o, w[n // (prm.shape[0] // len(ang))], prm[n], np.zeros(3)])
-    return sw, float(score[n])
+    return np.concatenate([o, w[n // (prm.shape[0] // len(ang))], prm[n], np.zeros(3)])
 
 
 _RING_WIDTHS_A = np.asarray(_RING_WIDTHS, dtype=float)
@@ -1185,7 +1187,7 @@ def _uncrossing_swirls(
             i, j = _crossing_pair_numpy(Q, G)
             if _crossing_severity(Q, G)[i, j] >= _CROSSING:
                 break
-        # K <= 4 (Simulation 2): the least-squares swirl, which the benchmarks favour there
+        # three keypoints: the least-squares axis-Gaussian swirl (no benchmark has K = 3)
         if Q.shape[0] >= _HYP_MIN_K:
             sw = _ring_or_hyperbolic(Q, G, i, j)
         else:
@@ -1195,20 +1197,6 @@ def _uncrossing_swirls(
         Q = _apply_swirls(Q, sw[None, :])
         out.append(sw)
     return as_swirls(np.array(out))
-
-
-#: the swirl family `_uncrossing_swirls` uses for K >= _HYP_MIN_K: "hyperbolic" (the ring
-#: swirl only when no hyperbolic one fits) or "ring" (the previous default, for comparison)
-_FAMILY = "hyperbolic"
-_HYP_MIN_K = 4
-
-
-def _ring_or_hyperbolic(Q: np.ndarray, G: np.ndarray, i: int, j: int) -> np.ndarray | None:
-    if _FAMILY == "hyperbolic":
-        hyp = _hyperbolic_swirl(Q, G, i, j)
-        if hyp is not None:
-            return hyp[0]
-    return _ring_swirl(Q, G, i, j)
 
 
 def _crossing_severity(Q: np.ndarray, G: np.ndarray) -> np.ndarray:
