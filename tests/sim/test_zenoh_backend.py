@@ -298,10 +298,18 @@ def test_a_command_completing_the_set_ticks_at_once_even_after_a_clock_tick(cell
     the next clock tick a whole period later."""
     ep = free_endpoint()
     sim = make_sim(cell_model, ZenohConfig(listen=(ep,)), rate_hz=2.0, command_timeout_s=3.0)
-    backend = ZenohBackend(ROBOTS, ZenohConfig(connect=(ep,)))
+    # states come every 0.5 s: with the default 0.1 s state timeout the backend would fault the
+    # links between ticks and suppress the commands (then an echo of an older command passes)
+    backend = ZenohBackend(ROBOTS, ZenohConfig(connect=(ep,), state_timeout_s=2.0))
     try:
         assert backend.wait_for_states(10.0)
         v = np.zeros(6)
+        # Both arms commanded once, however their first commands are ticked (the first alone
+        # is a full set of the arms commanded so far), so that from now on a set is both.
+        for robot in ROBOTS:
+            backend.send_joint_velocities(robot, v)
+        seqs = {robot: backend._links[robot].command_seq for robot in ROBOTS}
+        wait_until(lambda: all(_echoed(backend, r, seqs[r]) for r in ROBOTS), 3.0)
         for robot in ROBOTS:
             backend.send_joint_velocities(robot, v)
         right_seq = backend._links["right_arm"].command_seq
@@ -311,10 +319,23 @@ def test_a_command_completing_the_set_ticks_at_once_even_after_a_clock_tick(cell
         left_seq = backend._links["left_arm"].command_seq
         # Not a full set: the clock tick (1.5 periods after the command tick) applies it.
         wait_until(lambda: _echoed(backend, "left_arm", left_seq), 2.0)
+        with sim._tick_lock:
+            t_clock = sim._last
+        t_send = time.monotonic()
         backend.send_joint_velocities("right_arm", v)
         right_seq = backend._links["right_arm"].command_seq
-        took = wait_until(lambda: _echoed(backend, "right_arm", right_seq), 2.0)
-        assert 0.2 < took < 0.4, took  # half a period, not a whole one
+        wait_until(lambda: _echoed(backend, "right_arm", right_seq), 2.0)
+        with sim._tick_lock:
+            t_tick = sim._last
+        assert backend._links["right_arm"].commands_suppressed == 0
+        # Half a period after the clock tick, not a whole one. (Timed from the sim's own ticks:
+        # on a loaded machine the echo can reach the test late, and a command sent half a period
+        # or more after the clock tick is rightly applied at once.)
+        gap, sent_after = t_tick - t_clock, t_send - t_clock
+        if sent_after < 0.2:
+            assert 0.2 < gap < 0.4, (gap, sent_after)
+        else:
+            assert t_tick - t_send < 0.1 and gap >= 0.25, (gap, sent_after)
     finally:
         backend.close()
         sim.stop()
