@@ -163,7 +163,18 @@ def as_swirls(a: Any) -> np.ndarray:
 def hyperbolic_shear(sw: np.ndarray) -> float:
     """sup rho |grad theta| of a hyperbolic swirl: theta0 / ((1 - edge) (delta1 - delta0))
     (rho |grad delta| = 1: delta is a distance in the metric |dx| / rho)."""
-    return float(abs(sw[6]) / ((1.0 - sw[13]) * (sw[12] - sw[11])))
+    return float(_ramp_shear(sw[6], sw[11], sw[12], sw[13]))
+
+
+def _ramp_shear(th0: Any, d0: Any, d1: Any, edge: float) -> Any:
+    """`hyperbolic_shear` of scalars or arrays of parameters."""
+    return np.abs(th0) / ((1.0 - edge) * (d1 - d0))
+
+
+def shear_norm(sh: Any) -> Any:
+    """||R (I + s a b^T)|| for orthonormal a, b (a swirl's Jacobian with shear s, scalar or
+    array): s / 2 + sqrt(1 + s^2 / 4)."""
+    return 0.5 * sh + np.sqrt(1.0 + 0.25 * sh * sh)
 
 
 def swirl_gradient_bound(sw: np.ndarray) -> float:
@@ -182,9 +193,7 @@ def swirl_gradient_bound(sw: np.ndarray) -> float:
     Hyperbolic swirls (delta1 > 0): exact, from `hyperbolic_shear`.
     """
     if len(sw) > 12 and sw[12] > 0:
-        # J = R (I + s a b^T) with a, b orthonormal: ||J|| = s / 2 + sqrt(1 + s^2 / 4)
-        sh = hyperbolic_shear(sw)
-        return float((0.5 * sh + math.sqrt(1.0 + 0.25 * sh * sh)) * (1.0 + 1e-12))
+        return float(shear_norm(hyperbolic_shear(sw)) * (1.0 + 1e-12))
     th0, c_rho, r02, c_z = abs(sw[6]), sw[7], sw[8], sw[9]
     c_q = sw[10] if len(sw) > 10 else 0.0
     if c_q <= 0:
@@ -954,8 +963,7 @@ def _hyperbolic_swirl(
     ok = d1 > d0 + 1e-3
     if not ok.any():
         return None
-    sh = np.abs(ang) / ((1.0 - _HYP_EDGE) * np.where(ok, d1 - d0, 1.0))
-    g = 0.5 * sh + np.sqrt(1.0 + 0.25 * sh * sh)
+    g = shear_norm(_ramp_shear(ang, d0, np.where(ok, d1, d0 + 1.0), _HYP_EDGE))
     # what remains: keypoints i and j turned rigidly, the others unmoved
     Y = np.broadcast_to(Q, (len(ang), *Q.shape)).copy()
     for k in (i, j):
@@ -1034,8 +1042,7 @@ def _swirl_sampled(th0, c_rho, r02, c_z, c_q, r0):
     dl = rho**2 - r02
     th = np.abs(th0) * np.exp(-c_rho * dl - c_q * dl * dl - c_z * z**2)
     ar = c_rho + 2.0 * c_q * dl
-    sh = (2.0 * th * rho * np.sqrt((ar * rho) ** 2 + (c_z * z) ** 2)).max((-1, -2))
-    return 0.5 * sh + np.sqrt(1.0 + 0.25 * sh * sh)
+    return shear_norm((2.0 * th * rho * np.sqrt((ar * rho) ** 2 + (c_z * z) ** 2)).max((-1, -2)))
 
 
 def _frame_rest(Y: np.ndarray, G: np.ndarray) -> np.ndarray:
