@@ -18,6 +18,7 @@ from server import runtime as rt
 from server.auth import resolve_token
 from server.http_errors import install_error_handlers
 from server.middleware import BodyLimit
+from server.security import Security
 from server.services import (
     MapService,
     MapServiceConfig,
@@ -84,10 +85,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
         settings = load_settings()
     services = build_services(settings)
+    security = Security.build(settings, services.store, services.token)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         services.store.open()
+        security.open()
         # Evaluations run mapping's numba kernels in this process: load them off the event
         # loop now rather than on the first request.
         import threading
@@ -108,6 +111,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         finally:
             rt.stop(services.runtime, services)
             fit_pool.shutdown()
+            security.close()
             services.store.close()
 
     app = FastAPI(
@@ -118,10 +122,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         separate_input_output_schemas=False,
     )
     app.state.services = services
+    app.state.security = security
     install_error_handlers(app)
-    from server.routes import health, stream
+    from server.routes import access, health, stream
 
     app.include_router(health.router)
+    app.include_router(access.router, prefix=API_PREFIX)
     app.include_router(stream.router, prefix=API_PREFIX)
     for module in ROUTERS:
         app.include_router(importlib.import_module(module).router, prefix=API_PREFIX)

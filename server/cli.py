@@ -1,4 +1,4 @@
-"""The `replica` command line: `serve`, `bench <suite>`, `robot-sim`.
+"""The `replica` command line: `serve`, `bench <suite>`, `robot-sim`, `users`.
 
 Each command lives in its own module with `configure(parser)` and `run(args) -> int`, imported
 only when that command runs, so `replica --help` stays fast and light.
@@ -17,6 +17,7 @@ from mapping.errors import ReplicaError
 COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("server.commands.serve", "run the REST API, the operator UI and the control loop"),
     "robot-sim": ("server.commands.robot_sim", "simulate arms behind Zenoh (a robot-side peer)"),
+    "users": ("server.commands.users", "add, list, remove accounts and set their roles"),
 }
 
 # bench suite -> (module, one-line help)

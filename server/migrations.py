@@ -79,6 +79,42 @@ MIGRATIONS: tuple[str, ...] = (
     """
     ALTER TABLE tag_maps ADD COLUMN offset_m TEXT NOT NULL DEFAULT '[0.0, 0.0, 0.0]';
     """,
+    # 3 (auth): accounts and roles, API tokens and login sessions (stored as SHA-256 digests),
+    # and the audit trail of commands that move or stop a robot or change what drives it.
+    """
+    CREATE TABLE accounts (
+        id INTEGER PRIMARY KEY AUTOINCREMENT,
+        name TEXT NOT NULL UNIQUE,
+        role TEXT NOT NULL CHECK (role IN ('observer', 'operator', 'admin')),
+        password_hash TEXT,
+        created_at REAL NOT NULL
+    );
+    CREATE TABLE api_tokens (
+        id INTEGER PRIMARY KEY AUTOINCREMENT,
+        account_id INTEGER NOT NULL REFERENCES accounts(id) ON DELETE CASCADE,
+        digest TEXT NOT NULL UNIQUE,
+        label TEXT NOT NULL,
+        created_at REAL NOT NULL,
+        revoked_at REAL
+    );
+    CREATE TABLE sessions (
+        digest TEXT PRIMARY KEY,
+        account_id INTEGER NOT NULL REFERENCES accounts(id) ON DELETE CASCADE,
+        created_at REAL NOT NULL,
+        expires_at REAL NOT NULL
+    );
+    CREATE TABLE audit (
+        id INTEGER PRIMARY KEY AUTOINCREMENT,
+        at REAL NOT NULL,
+        account TEXT NOT NULL,
+        role TEXT NOT NULL,
+        via TEXT NOT NULL,
+        client TEXT NOT NULL,
+        action TEXT NOT NULL,
+        detail TEXT NOT NULL,
+        outcome TEXT NOT NULL
+    );
+    """,
 )
 
 SCHEMA_VERSION = len(MIGRATIONS)

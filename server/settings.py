@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field, field_validator
+from pydantic import BaseModel, Field, field_validator, model_validator
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
@@ -81,6 +81,17 @@ class Settings(BaseSettings):
         None, description="Bearer token for /api/v1; generated and stored when unset."
     )
     cors_origins: list[str] = Field(default_factory=list, description="Allowed CORS origins.")
+    tls_cert: Path | None = Field(None, description="TLS certificate (PEM): serve HTTPS/WSS.")
+    tls_key: Path | None = Field(None, description="TLS private key (PEM) of tls_cert.")
+    session_ttl_s: float = Field(
+        8 * 3600.0, gt=0, le=30 * 86400, description="Lifetime of a login session [s]."
+    )
+    login_max_failures: int = Field(
+        5, ge=1, le=1000, description="Failed logins a client may make per login_window_s."
+    )
+    login_window_s: float = Field(
+        60.0, gt=0, le=86400, description="Window of the login rate limit [s]."
+    )
     max_body_bytes: int = Field(1 << 20, gt=0, description="Largest accepted request body.")
     demo: bool = Field(True, description="Preload the paper's Experiment 1 cell on first start.")
     default_method: str = Field("auto", description="Method used when a fit names none.")
@@ -108,6 +119,20 @@ class Settings(BaseSettings):
         if value is not None and len(value.strip()) < 16:
             raise ValueError("api_token must be at least 16 characters")
         return value
+
+    @model_validator(mode="after")
+    def _tls_pair(self) -> Settings:
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("tls_cert and tls_key must be given together")
+        for name in ("tls_cert", "tls_key"):
+            path = getattr(self, name)
+            if path is not None and not Path(path).is_file():
+                raise ValueError(f"{name}: file '{path}' does not exist")
+        return self
+
+    @property
+    def tls(self) -> bool:
+        return self.tls_cert is not None
 
     @classmethod
     def settings_customise_sources(

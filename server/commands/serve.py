@@ -32,6 +32,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add("--zenoh-connect", action="append", metavar="EP", help="Zenoh endpoint to connect to")
     add("--zenoh-listen", action="append", metavar="EP", help="Zenoh endpoint to listen on")
     add("--zenoh-config", type=Path, metavar="FILE", help="Zenoh JSON5 configuration file")
+    add("--tls-cert", type=Path, metavar="FILE", help="TLS certificate (PEM): serve HTTPS/WSS")
+    add("--tls-key", type=Path, metavar="FILE", help="TLS private key (PEM) of --tls-cert")
     add("--log-level", choices=["debug", "info", "warning", "error"], help="log level")
 
 
@@ -49,6 +51,8 @@ def settings_from_args(args: argparse.Namespace) -> Any:
         "config": args.config,
         "backend": args.backend,
         "log_level": args.log_level,
+        "tls_cert": getattr(args, "tls_cert", None),
+        "tls_key": getattr(args, "tls_key", None),
         "ui": False if args.no_ui else None,
         "loop": False if args.no_loop else None,
         "demo": False if args.no_demo else None,
@@ -101,6 +105,7 @@ def run(args: argparse.Namespace) -> int:
     sock = bind_socket(settings.host, settings.port)
     host, port = sock.getsockname()[:2]
     shown = f"[{host}]" if ":" in host else host
+    scheme = "https" if settings.tls else "http"
     config = uvicorn.Config(
         app,
         log_level=settings.log_level,
@@ -108,6 +113,8 @@ def run(args: argparse.Namespace) -> int:
         lifespan="on",
         timeout_graceful_shutdown=5,
         ws_ping_interval=20,
+        ssl_certfile=settings.tls_cert,
+        ssl_keyfile=settings.tls_key,
     )
     server = uvicorn.Server(config)
 
@@ -118,7 +125,8 @@ def run(args: argparse.Namespace) -> int:
             return
         rt = app.state.services.runtime
         lines = [
-            f"replica: REST http://{shown}:{port}/api/v1  (OpenAPI http://{shown}:{port}/docs)"
+            f"replica: REST {scheme}://{shown}:{port}/api/v1"
+            f"  (OpenAPI {scheme}://{shown}:{port}/docs)"
         ]
         if not settings.ui:
             lines.append("replica: UI   off (--no-ui)")
@@ -129,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
         elif rt.loop is None:
             lines.append("replica: loop not started (see the log)")
         if generated:
-            lines.append(f"replica: API token {token}")
+            lines.append(f"replica: API token {token}  (the admin account's)")
             lines.append(f"replica: (stored in {token_path(settings)}, mode 0600; shown only now)")
         elif settings.api_token:
             lines.append("replica: API token from REPLICA_API_TOKEN")

@@ -9,7 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from server import camera_store as cs
 from server.errors import ConflictError, InvalidInputError
-from server.routes.deps import AUTH, errors, services
+from server.routes.deps import ADMIN, AUTH, errors, services
 from server.schemas import Name
 from server.services import Services
 from server.validation import NAME_PATTERN
@@ -88,7 +88,13 @@ def list_cameras(
     return CameraList(cameras=[CameraOut.of(r) for r in cs.list_cameras(svc.store, workspace)])
 
 
-@router.post("", status_code=201, operation_id="create_camera", responses=errors(404, 409, 422))
+@router.post(
+    "",
+    status_code=201,
+    operation_id="create_camera",
+    dependencies=ADMIN,
+    responses=errors(404, 409, 422),
+)
 def create_camera(body: CameraIn, svc: Svc) -> CameraOut:
     if body.name is None:
         raise InvalidInputError("name: required", field="name")
@@ -109,6 +115,7 @@ def get_camera(name: CamName, svc: Svc) -> CameraOut:
 @router.put(
     "/{name}",
     operation_id="put_camera",
+    dependencies=ADMIN,
     responses={**errors(404, 422), 201: {"model": CameraOut, "description": "Created"}},
 )
 def put_camera(name: CamName, body: CameraIn, svc: Svc, response: Response) -> CameraOut:
@@ -121,7 +128,13 @@ def put_camera(name: CamName, body: CameraIn, svc: Svc, response: Response) -> C
     return CameraOut.of(rec)
 
 
-@router.delete("/{name}", status_code=204, operation_id="delete_camera", responses=errors(404, 422))
+@router.delete(
+    "/{name}",
+    status_code=204,
+    operation_id="delete_camera",
+    dependencies=ADMIN,
+    responses=errors(404, 422),
+)
 def delete_camera(name: CamName, svc: Svc) -> Response:
     cs.delete_camera(svc.store, name)
     return Response(status_code=204)

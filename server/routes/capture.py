@@ -20,7 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from server import camera_store as cs
 from server.errors import InvalidInputError, NotFoundError
-from server.routes.deps import AUTH, errors, services
+from server.routes.deps import ADMIN, AUTH, errors, services
 from server.services import Services
 from server.validation import NAME_PATTERN
 from sim.capture import (
@@ -107,14 +107,20 @@ def get_tag_map(name: WsName, svc: Svc) -> TagMapOut:
     return TagMapOut.of(name, tm)
 
 
-@router.put("/{name}/tags", operation_id="put_tag_map", responses=errors(404, 422))
+@router.put(
+    "/{name}/tags", operation_id="put_tag_map", dependencies=ADMIN, responses=errors(404, 422)
+)
 def put_tag_map(name: WsName, body: TagMapIn, svc: Svc) -> TagMapOut:
     tm = _tag_map(body.tags, body.tag_size_m, body.offset_m)
     return TagMapOut.of(name, cs.put_tag_map(svc.store, name, tm))
 
 
 @router.delete(
-    "/{name}/tags", status_code=204, operation_id="delete_tag_map", responses=errors(404, 422)
+    "/{name}/tags",
+    status_code=204,
+    operation_id="delete_tag_map",
+    dependencies=ADMIN,
+    responses=errors(404, 422),
 )
 def delete_tag_map(name: WsName, svc: Svc) -> Response:
     cs.delete_tag_map(svc.store, name)
@@ -259,6 +265,7 @@ def _twin_frames(
 @router.post(
     "/{name}/capture",
     operation_id="capture_keypoints",
+    dependencies=ADMIN,
     responses=errors(404, 422),
     openapi_extra={"description": __doc__},
 )

@@ -11,7 +11,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 
-from server.routes.deps import AUTH, errors, services
+from server.audit import AuditAction
+from server.routes.deps import AUTH, command, errors, services
 from server.schemas import EvaluateBatch, EvaluateOne, MapIn, MapList, MapOut, PoseBatchOut, PoseOut
 from server.services import Services
 from server.validation import check_wxyz
@@ -33,7 +34,13 @@ def _fit_limiter(request: Request) -> anyio.CapacityLimiter:
     return limiter
 
 
-@router.post("", status_code=201, operation_id="create_map", responses=errors(404, 409, 422))
+@router.post(
+    "",
+    status_code=201,
+    operation_id="create_map",
+    responses=errors(404, 409, 422),
+    dependencies=command(AuditAction.FIT_MAP),
+)
 async def create_map(body: MapIn, request: Request, svc: Svc) -> MapOut:
     """Fit a map from `primary`'s keypoints to `follower`'s (matched by name) and store it."""
     record = await anyio.to_thread.run_sync(
@@ -57,13 +64,24 @@ def get_map(id: MapId, svc: Svc) -> MapOut:
     return MapOut.of(svc.maps.get(id))
 
 
-@router.delete("/{id}", status_code=204, operation_id="delete_map", responses=errors(404, 409, 422))
+@router.delete(
+    "/{id}",
+    status_code=204,
+    operation_id="delete_map",
+    responses=errors(404, 409, 422),
+    dependencies=command(AuditAction.DELETE_MAP),
+)
 def delete_map(id: MapId, svc: Svc) -> Response:
     svc.maps.delete(id)
     return Response(status_code=204)
 
 
-@router.post("/{id}/refit", operation_id="refit_map", responses=errors(404, 409, 422))
+@router.post(
+    "/{id}/refit",
+    operation_id="refit_map",
+    responses=errors(404, 409, 422),
+    dependencies=command(AuditAction.REFIT),
+)
 async def refit_map(id: MapId, request: Request, svc: Svc) -> MapOut:
     """Fit again from the workspaces' current keypoints (clears `stale`)."""
     record = await anyio.to_thread.run_sync(

@@ -1,6 +1,7 @@
 """`WS /api/v1/stream`: the teleop state (follower targets, joint states, safety) pushed at
-`settings.stream_rate_hz` (>= 30 Hz). Auth: `Authorization: Bearer <token>` header, or
-`?token=<token>` for browsers, which cannot set WebSocket headers."""
+`settings.stream_rate_hz` (>= 30 Hz). Auth: `Authorization: Bearer <token>` header,
+`?token=<token>` for browsers, which cannot set WebSocket headers, or the session cookie
+(from a page of this server)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import time
 import anyio
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
-from server.auth import token_matches
+from server.routes.deps import ws_principal
 from server.schemas import state_json
 
 router = APIRouter(tags=["stream"])
@@ -19,10 +20,8 @@ router = APIRouter(tags=["stream"])
 @router.websocket("/stream")
 async def stream(ws: WebSocket) -> None:
     svc = ws.app.state.services
-    header = ws.headers.get("authorization")
-    query = ws.query_params.get("token")
-    if not (token_matches(svc.token, header) or token_matches(svc.token, f"Bearer {query}")):
-        await ws.close(code=1008, reason="missing or invalid bearer token")
+    if ws_principal(ws) is None:
+        await ws.close(code=1008, reason="missing or invalid bearer token or session")
         return
     await ws.accept()
     period_s = 1.0 / svc.settings.stream_rate_hz

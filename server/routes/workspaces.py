@@ -8,7 +8,7 @@ from fastapi import APIRouter, Depends, Path, Query, Response
 from pydantic import BaseModel, ConfigDict, Field
 
 from server.errors import InvalidInputError
-from server.routes.deps import AUTH, errors, services
+from server.routes.deps import ADMIN, AUTH, errors, services
 from server.schemas import (
     KeypointIn,
     Name,
@@ -55,7 +55,13 @@ def list_workspaces(svc: Svc) -> WorkspaceList:
     return WorkspaceList(workspaces=[WorkspaceOut.of(w) for w in svc.workspaces.list()])
 
 
-@router.post("", status_code=201, operation_id="create_workspace", responses=errors(409, 422))
+@router.post(
+    "",
+    status_code=201,
+    operation_id="create_workspace",
+    dependencies=ADMIN,
+    responses=errors(409, 422),
+)
 def create_workspace(body: WorkspaceIn, svc: Svc) -> WorkspaceOut:
     ws = svc.workspaces.create(body.name, body.robot, body.frame, _dump(body.keypoints))
     return WorkspaceOut.of(ws)
@@ -66,7 +72,9 @@ def get_workspace(name: WsName, svc: Svc) -> WorkspaceOut:
     return WorkspaceOut.of(svc.workspaces.get(name))
 
 
-@router.put("/{name}", operation_id="replace_workspace", responses=errors(404, 409, 422))
+@router.put(
+    "/{name}", operation_id="replace_workspace", dependencies=ADMIN, responses=errors(404, 409, 422)
+)
 def replace_workspace(name: WsName, body: WorkspaceReplaceIn, svc: Svc) -> WorkspaceOut:
     if body.name is not None and body.name != name:
         raise InvalidInputError(
@@ -78,7 +86,11 @@ def replace_workspace(name: WsName, body: WorkspaceReplaceIn, svc: Svc) -> Works
 
 
 @router.delete(
-    "/{name}", status_code=204, operation_id="delete_workspace", responses=errors(404, 409, 422)
+    "/{name}",
+    status_code=204,
+    operation_id="delete_workspace",
+    dependencies=ADMIN,
+    responses=errors(404, 409, 422),
 )
 def delete_workspace(
     name: WsName,
@@ -92,6 +104,7 @@ def delete_workspace(
 @router.put(
     "/{name}/keypoints/{keypoint}",
     operation_id="upsert_keypoint",
+    dependencies=ADMIN,
     responses={**errors(404, 409, 422), 201: {"model": WorkspaceOut, "description": "Created"}},
 )
 def upsert_keypoint(
@@ -108,6 +121,7 @@ def upsert_keypoint(
     "/{name}/keypoints/{keypoint}",
     status_code=204,
     operation_id="delete_keypoint",
+    dependencies=ADMIN,
     responses=errors(404, 422),
 )
 def delete_keypoint(name: WsName, keypoint: KpName, svc: Svc) -> Response:

@@ -143,7 +143,7 @@ class LiveServer:
             if not line:
                 break
             self.output.append(line)
-            m = re.search(r"REST (http://\S+)/api/v1", line)
+            m = re.search(r"REST (https?://\S+)/api/v1", line)
             if m:
                 self.url = m.group(1)
             if line.startswith("replica: ready"):

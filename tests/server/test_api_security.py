@@ -26,7 +26,7 @@ async def test_every_api_route_needs_the_token(tmp_path):
         routes = [
             (method.upper(), path)
             for path, ops in paths.items()
-            if path.startswith("/api/v1")
+            if path.startswith("/api/v1") and path != "/api/v1/login"
             for method in ops
         ]
         assert len(routes) >= 15
