@@ -107,8 +107,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 rt.start_loop(settings, services, services.runtime)
             if settings.ui:
                 rt.start_ui(settings, services, services.runtime)
+                if services.runtime.ui is not None:
+                    from server import ui_proxy
+
+                    ui_proxy.attach(app, services.runtime.ui)
             yield
         finally:
+            ui_http = getattr(app.state, "ui_http", None)
+            if ui_http is not None:
+                await ui_http.aclose()
             rt.stop(services.runtime, services)
             fit_pool.shutdown()
             security.close()
@@ -124,9 +131,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.services = services
     app.state.security = security
     install_error_handlers(app)
+    from server import ui_proxy
     from server.routes import access, health, stream
 
     app.include_router(health.router)
+    app.include_router(ui_proxy.router)
     app.include_router(access.router, prefix=API_PREFIX)
     app.include_router(stream.router, prefix=API_PREFIX)
     for module in ROUTERS:

@@ -206,11 +206,12 @@ def _snapshot_of_state(state: Any) -> _SnapshotView:
 
 
 def ui_config(settings: Settings) -> Any:
-    """`web.UIConfig` from the settings (the UI binds where the REST API does)."""
+    """`web.UIConfig` from the settings. Viser binds to loopback only: browsers reach it
+    through the login proxy on the REST port (`/ui/`, server/ui_proxy.py)."""
     from web import UIConfig
 
     return UIConfig(
-        host=settings.host,
+        host="127.0.0.1",
         port=settings.ui_port,
         workspace_lo_m=tuple(settings.control.workspace_lo_m),
         workspace_hi_m=tuple(settings.control.workspace_hi_m),

@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from mapping.errors import ReplicaError
+from web.access import TabAccess
 from web.config import UIConfig
 from web.control import ControlArbiter, ControlState
 from web.errors import UIError
@@ -145,6 +146,7 @@ class OperatorUI:
         self.teleop = teleop
         self.maps = maps
         self.control = ControlArbiter()
+        self.access = TabAccess(self)  # who each tab is, once a login proxy attaches
         self.stats = UIStats()
         self._model = model
         self._server: viser.ViserServer | None = None
@@ -338,6 +340,8 @@ class OperatorUI:
     # ----------------------------------------------------------------- clients
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
+        if not self.access.admit(client.client_id):
+            return
         panel = _Panel(client=client)
         with self._lock:
             self._panels[client.client_id] = panel
@@ -345,12 +349,14 @@ class OperatorUI:
             self._build_panel(panel)
         except Exception:  # a tab that closes while its GUI is built
             log.exception("ui: building the panel of client %s failed", client.client_id)
+        self.access.connected(panel)
         self.control.connect(client.client_id)
         self._refresh_panel(panel, self._snapshot, force=True)
 
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
         with self._lock:
             self._panels.pop(client.client_id, None)
+        self.access.disconnected(client.client_id)
         self.control.disconnect(client.client_id)
 
     def _build_panel(self, panel: _Panel) -> None:
@@ -371,7 +377,7 @@ class OperatorUI:
         panel.take = gui.add_button("Take control", color="blue")
         panel.take.on_click(lambda _e: self._take(cid))
         panel.release = gui.add_button("Release control", disabled=True)
-        panel.release.on_click(lambda _e: self.control.release(cid))
+        panel.release.on_click(lambda _e: self.access.release(cid))
         with gui.add_folder("Drive"):
             panel.engage = gui.add_button("Engage", color="green", disabled=True)
             panel.engage.on_click(lambda _e: self._command(cid, "engage", self._engage))
@@ -428,10 +434,14 @@ class OperatorUI:
             self._refresh_panel(panel, self._snapshot, force=True)
 
     def _take(self, cid: int) -> None:
+        if not self.access.allows(cid, "take control"):
+            return
         try:
             self.control.take(cid)
         except KeyError as exc:
             log.warning("ui: %s", exc)
+            return
+        self.access.record(cid, "take control")
 
     # ----------------------------------------------------------------- commands
 
@@ -448,6 +458,8 @@ class OperatorUI:
 
     def _command(self, cid: int, what: str, action: Any, *, any_tab: bool = False) -> bool:
         """Run a loop command for tab `cid` if it may; report refusals to that tab."""
+        if not self.access.allows(cid, what):
+            return False
         if not any_tab and not self.control.may_command(cid):
             self._notify(cid, f"{what} refused", "Take control first: another tab drives.")
             return False
@@ -455,11 +467,13 @@ class OperatorUI:
             action()
         except ReplicaError as exc:
             self._notify(cid, f"{what} failed", str(exc))
+            self.access.record(cid, what, outcome=f"failed: {exc}")
             return False
         except Exception as exc:
             log.exception("ui: %s failed", what)
             self._notify(cid, f"{what} failed", f"{type(exc).__name__}: {exc}")
             return False
+        self.access.record(cid, what)
         self._refresh_now()
         return True
 
@@ -615,6 +629,7 @@ class OperatorUI:
         else:
             self._active[follower] = active
             self._map_ids[follower] = active.map_id
+            self.access.record(cid, f"refit {follower} {method} map={active.map_id}")
         finally:
             self._fitting.pop(follower, None)
         self._show_map(follower)

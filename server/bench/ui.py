@@ -103,7 +103,13 @@ class _Stack:
         self.ui = ui
         self.app = create_app(settings)
         self.server = uvicorn.Server(
-            uvicorn.Config(self.app, host="127.0.0.1", port=0, log_level="warning")
+            uvicorn.Config(
+                self.app,
+                host="127.0.0.1",
+                port=0,
+                log_level="warning",
+                ws_per_message_deflate=False,  # as `replica serve`
+            )
         )
         self.thread = threading.Thread(target=self.server.run, name="bench-ui-server", daemon=True)
 
@@ -115,7 +121,15 @@ class _Stack:
         services = self.app.state.services
         if services.runtime.loop is None or (self.ui and services.runtime.ui is None):
             raise RuntimeError(f"bench ui: loop or UI missing: {services.runtime.problems}")
+        port = self.server.servers[0].sockets[0].getsockname()[1]
+        self.base_url = f"http://127.0.0.1:{port}"
         return services
+
+    def login(self) -> dict[str, Any]:
+        """A session cookie of an operator account, for a browser on the UI (`/ui/`)."""
+        from server.ui_proxy import browser_session
+
+        return browser_session(self.app, self.base_url, "bench", "operator")
 
     def __exit__(self, *exc: object) -> None:
         self.server.should_exit = True
@@ -227,11 +241,14 @@ def run(args: argparse.Namespace) -> int:
                     results.append({"browsers": "no UI", **_measure(svc, args.seconds)})
                 svc.teleop.disengage()
             print(f"bench ui: no UI: {results[-1]['ticks_per_s']:.1f} ticks/s", flush=True)
-    with tempfile.TemporaryDirectory(prefix="replica-bench-ui-") as tmp, _Stack(Path(tmp)) as svc:
+    with (
+        tempfile.TemporaryDirectory(prefix="replica-bench-ui-") as tmp,
+        (stack := _Stack(Path(tmp))) as svc,
+    ):
         svc.teleop.set_primary_target(CENTRE_M.tolist(), DOWN_WXYZ)
         svc.teleop.engage()
         with _Driver(svc.teleop, args.radius):
-            browsers = _Browsers(svc.runtime.ui, _viewport(args.viewport), args.browser_nice)
+            browsers = _Browsers(svc.runtime.ui, _viewport(args.viewport), args.browser_nice, stack)
             try:
                 for n in counts:
                     browsers.resize(n)
@@ -301,13 +318,14 @@ def _viewport(text: str) -> dict[str, int]:
 class _Browsers:
     """Separate chromium processes, each with one UI tab."""
 
-    def __init__(self, ui: Any, viewport: dict[str, int], nice: int = 0) -> None:
+    def __init__(self, ui: Any, viewport: dict[str, int], nice: int = 0, stack: Any = None) -> None:
         from playwright.sync_api import sync_playwright
 
         self._viewport, self._nice = viewport, nice
         if not Path(CHROMIUM).exists():
             raise SystemExit(f"bench ui: {CHROMIUM} is not installed (Debian package chromium)")
         self._ui = ui
+        self._stack = stack
         self._pw = sync_playwright().start()
         self._open: list[Any] = []
 
@@ -321,7 +339,9 @@ class _Browsers:
             )
             self._open.append(browser)
             page = browser.new_page(viewport=self._viewport)
-            page.goto(self._ui.url, timeout=60_000)
+            # Through the login proxy, as an operator's browser reaches it.
+            page.context.add_cookies([self._stack.login()])
+            page.goto(f"{self._stack.base_url}/ui/", timeout=60_000)
             _wait(lambda b=before: len(self._ui.server.get_clients()) > b, 60, "the tab")
             if self._nice:
                 _renice_browsers(self._nice)

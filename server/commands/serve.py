@@ -113,6 +113,9 @@ def run(args: argparse.Namespace) -> int:
         lifespan="on",
         timeout_graceful_shutdown=5,
         ws_ping_interval=20,
+        # The UI proxy relays Viser's large scene messages; deflating them costs more CPU
+        # than it saves on a LAN (Viser turns compression off for the same reason).
+        ws_per_message_deflate=False,
         ssl_certfile=settings.tls_cert,
         ssl_keyfile=settings.tls_key,
     )
@@ -131,7 +134,8 @@ def run(args: argparse.Namespace) -> int:
         if not settings.ui:
             lines.append("replica: UI   off (--no-ui)")
         else:
-            lines.append(f"replica: UI   {rt.ui_url or 'not started (see the log)'}")
+            ui = f"{scheme}://{shown}:{port}/ui/" if rt.ui is not None else None
+            lines.append(f"replica: UI   {ui or 'not started (see the log)'}")
         if not settings.loop:
             lines.append("replica: loop off (--no-loop)")
         elif rt.loop is None:

@@ -44,6 +44,7 @@ class Stack:
 
     services: Any
     base_url: str
+    app: Any = None
 
     @property
     def ui(self) -> Any:
@@ -92,7 +93,14 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         log_level="warning",
     )
     app = create_app(settings)
-    config = uvicorn.Config(app, host="127.0.0.1", port=0, log_level="warning", lifespan="on")
+    config = uvicorn.Config(
+        app,
+        host="127.0.0.1",
+        port=0,
+        log_level="warning",
+        lifespan="on",
+        ws_per_message_deflate=False,  # as `replica serve`
+    )
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, name="uvicorn-web-tests", daemon=True)
     thread.start()
@@ -104,7 +112,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         services = app.state.services
         assert services.runtime.ui is not None, services.runtime.problems
         assert services.runtime.loop is not None, services.runtime.problems
-        yield Stack(services=services, base_url=f"http://127.0.0.1:{port}")
+        yield Stack(services=services, base_url=f"http://127.0.0.1:{port}", app=app)
     finally:
         server.should_exit = True
         thread.join(timeout=30)
@@ -126,13 +134,19 @@ def browser() -> Iterator[Any]:
             instance.close()
 
 
-def _open_tab(browser: Any, stack: Stack, contexts: list[Any]) -> Any:
+def open_tab(
+    browser: Any, stack: Stack, contexts: list[Any], account: tuple[str, str] = ("olga", "operator")
+) -> Any:
+    """A logged-in UI tab (through the login proxy on the REST port) in a new context."""
+    from server.ui_proxy import browser_session
+
     before = set(stack.ui.server.get_clients())
     context = browser.new_context(viewport={"width": 1100, "height": 720})
     contexts.append(context)
+    context.add_cookies([browser_session(stack.app, stack.base_url, *account)])
     page = context.new_page()
     page.set_default_timeout(30_000)
-    page.goto(stack.ui.url, timeout=60_000)
+    page.goto(f"{stack.base_url}/ui/", timeout=60_000)
     page.get_by_role("button", name="E-STOP", exact=True).wait_for(state="visible", timeout=60_000)
     new = wait_for(lambda: set(stack.ui.server.get_clients()) - before, 30, "the tab to connect")
     page.client_id = next(iter(new))
@@ -147,7 +161,7 @@ def tabs(browser: Any, stack: Stack) -> Iterator[tuple[Any, Any]]:
     viser client into a software-rendered browser is the slowest step of these tests."""
     contexts: list[Any] = []
     try:
-        yield _open_tab(browser, stack, contexts), _open_tab(browser, stack, contexts)
+        yield open_tab(browser, stack, contexts), open_tab(browser, stack, contexts)
     finally:
         for context in contexts:
             # A browser already gone must not hide the test's result.
