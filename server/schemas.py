@@ -8,18 +8,62 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, WithJsonSchema
 
 from server.records import Keypoint, MapRecord, Pose, RobotState, TeleopState, Workspace
-from server.validation import MAX_ABS_POSITION_M, NAME_PATTERN
+from server.validation import MAX_ABS_POSITION_M, NAME_PATTERN, QUAT_NORM_TOLERANCE
 
 Coord = Annotated[float, Field(allow_inf_nan=False, ge=-MAX_ABS_POSITION_M, le=MAX_ABS_POSITION_M)]
-Component = Annotated[float, Field(allow_inf_nan=False, ge=-1.5, le=1.5)]
+# A unit quaternion's components lie in [-1, 1] (plus the norm tolerance the services allow).
+Component = Annotated[
+    float,
+    Field(allow_inf_nan=False, ge=-1 - QUAT_NORM_TOLERANCE, le=1 + QUAT_NORM_TOLERANCE),
+]
 Finite = Annotated[float, Field(allow_inf_nan=False, ge=-1e6, le=1e6)]
 Position = Annotated[list[Coord], Field(min_length=3, max_length=3, examples=[[0.5, 0.2, 1.2]])]
 Wxyz = Annotated[list[Component], Field(min_length=4, max_length=4, examples=[[1.0, 0, 0, 0]])]
 Vector3 = Annotated[list[Finite], Field(min_length=3, max_length=3, examples=[[0.1, 0, 0]])]
 Name = Annotated[str, Field(pattern=NAME_PATTERN, examples=["left"])]
+
+# Matrices as far as JSON Schema can say: fixed shapes, the constant entries fixed, ranges.
+# What it cannot say (a rotation's orthonormality, a quaternion's unit norm, a principal point
+# inside the image) the services check and refuse with 422 naming the field.
+Num = Annotated[float, Field(allow_inf_nan=False, ge=-1e6, le=1e6)]
+Pixels = Annotated[float, Field(allow_inf_nan=False, ge=0, le=20000)]
+Focal = Annotated[float, Field(allow_inf_nan=False, gt=0, le=1e6)]
+Zero = Literal[0]
+One = Literal[1]
+# K: [[fx, s, cx], [0, fy, cy], [0, 0, 1]], or the same 9 numbers row-major.
+Intrinsics = (
+    tuple[tuple[Focal, Num, Pixels], tuple[Zero, Focal, Pixels], tuple[Zero, Zero, One]]
+    | tuple[Focal, Num, Pixels, Zero, Focal, Pixels, Zero, Zero, One]
+)
+Unit = Annotated[float, Field(allow_inf_nan=False, ge=-1, le=1)]
+# T: [[R | t], [0, 0, 0, 1]] with every rotation entry in [-1, 1] and t within 100 m.
+RigidRow = tuple[Unit, Unit, Unit, Coord]
+Rigid = tuple[RigidRow, RigidRow, RigidRow, tuple[Zero, Zero, Zero, One]]
+# OpenCV distortion: 0, 4, 5, 8, 12 or 14 coefficients.
+Distortion = (
+    Annotated[list[Num], Field(min_length=0, max_length=0)]
+    | Annotated[list[Num], Field(min_length=4, max_length=5)]
+    | Annotated[list[Num], Field(min_length=8, max_length=8)]
+    | Annotated[list[Num], Field(min_length=12, max_length=12)]
+    | Annotated[list[Num], Field(min_length=14, max_length=14)]
+)
+
+
+def documented_as(shape: Any) -> Any:
+    """Accept any JSON list but document `shape`: the service's own check then names the
+    problem in words ("3x3", "focal lengths", "principal point") a union error cannot."""
+    return WithJsonSchema(TypeAdapter(shape).json_schema())
+
+
+IntrinsicsIn = Annotated[list[Any], documented_as(Intrinsics)]
+RigidIn = Annotated[list[Any], documented_as(Rigid)]
+DistortionIn = Annotated[list[Any], documented_as(Distortion)]
+
+# AprilTag 36h11 ids 0..586, written as JSON object keys.
+TAG_ID_PATTERN = r"^(?:[0-9]|[1-9][0-9]|[1-4][0-9]{2}|5[0-7][0-9]|58[0-6])$"
 
 _STRICT = ConfigDict(extra="forbid", strict=True)
 

@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from server import camera_store as cs
 from server.errors import ConflictError, InvalidInputError
 from server.routes.deps import ADMIN, AUTH, errors, services
-from server.schemas import Name
+from server.schemas import DistortionIn, IntrinsicsIn, Name, RigidIn
 from server.services import Services
 from server.validation import NAME_PATTERN
 from sim.capture import CameraModel, CaptureError
@@ -40,10 +40,11 @@ class CameraIn(BaseModel):
     workspace: Name = Field(description="Workspace whose frame the extrinsics are in.")
     width: int = Field(gt=0, le=20000, description="Image width [px].")
     height: int = Field(gt=0, le=20000, description="Image height [px].")
-    # Any inside: the shape is checked by CameraModel, whose message names it ("3x3").
-    K: list[Any] = Field(description="3x3 intrinsics [px] (rows), or 9 numbers row-major.")
-    dist: list[Num] = Field(default_factory=list, description="Distortion coefficients.")
-    T_workspace_camera: list[list[Num]] = Field(description="4x4 camera pose in the workspace.")
+    K: IntrinsicsIn = Field(description="3x3 intrinsics [px] (rows), or 9 numbers row-major.")
+    dist: DistortionIn = Field(default_factory=list, description="Distortion coefficients.")
+    T_workspace_camera: RigidIn = Field(
+        description="4x4 camera pose in the workspace (rotation orthonormal, det +1)."
+    )
 
 
 class CameraOut(BaseModel):

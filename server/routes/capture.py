@@ -21,6 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from server import camera_store as cs
 from server.errors import InvalidInputError, NotFoundError
 from server.routes.deps import ADMIN, AUTH, errors, services
+from server.schemas import TAG_ID_PATTERN, Name, documented_as
 from server.services import Services
 from server.validation import NAME_PATTERN
 from sim.capture import (
@@ -45,6 +46,14 @@ _TWINS_LOCK = threading.Lock()
 
 
 # tag maps --------------------------------------------------------------------------------
+TagIds = Annotated[
+    dict[Annotated[str, Field(pattern=TAG_ID_PATTERN)], Name],
+    Field(min_length=1, max_length=587, json_schema_extra={"additionalProperties": False}),
+]
+TagSize = Annotated[float, Field(allow_inf_nan=False, ge=0.001, le=2.0)]
+Offset = Annotated[list[Num], Field(min_length=3, max_length=3)]
+
+
 class TagMapIn(BaseModel):
     """Which AprilTag (36h11 id) marks which keypoint; several tags may mark one keypoint."""
 
@@ -60,9 +69,14 @@ class TagMapIn(BaseModel):
             ]
         },
     )
-    tags: dict[str, str] = Field(description="Tag id (as a string) -> keypoint name.")
-    tag_size_m: Num = Field(description="Side of the tag's black square [m].")
-    offset_m: list[Num] = Field(
+    # Documented tightly; checked by TagMap.create, whose messages name the problem.
+    tags: Annotated[dict[str, Any], documented_as(TagIds)] = Field(
+        description="Tag id (as a string) -> keypoint name."
+    )
+    tag_size_m: Annotated[Num, documented_as(TagSize)] = Field(
+        description="Side of the tag's black square [m]."
+    )
+    offset_m: Annotated[list[Num], documented_as(Offset)] = Field(
         default_factory=lambda: [0.0, 0.0, 0.0],
         description="Keypoint in each tag's frame (x right, y up, z out of the tag) [m].",
     )
