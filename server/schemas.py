@@ -10,6 +10,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, WithJsonSchema
 
+from mapping import METHODS
 from server.records import Keypoint, MapRecord, Pose, RobotState, TeleopState, Workspace
 from server.validation import MAX_ABS_POSITION_M, NAME_PATTERN, QUAT_NORM_TOLERANCE
 
@@ -182,7 +183,10 @@ class MapIn(BaseModel):
     )
     primary: Name = Field(description="Workspace of the primary robot (the map's source).")
     follower: Name = Field(description="Workspace of the follower robot (the map's target).")
-    method: str | None = Field(
+    method: Annotated[
+        str | None,
+        WithJsonSchema({"anyOf": [{"enum": list(METHODS)}, {"type": "null"}]}),
+    ] = Field(
         None, max_length=32, description="Fitting method; the server's default_method if null."
     )
     options: dict[str, Any] = Field(default_factory=dict, description="Method options.")
