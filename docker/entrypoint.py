@@ -57,7 +57,8 @@ def probe_url(host: str, port: int) -> str:
         host = "::1"
     if ":" in host:
         host = f"[{host}]"
-    return f"http://{host}:{port}/healthz"
+    scheme = "https" if os.environ.get("REPLICA_TLS_CERT") else "http"
+    return f"{scheme}://{host}:{port}/healthz"
 
 
 def _serve_flags(args: Sequence[str]) -> argparse.Namespace:

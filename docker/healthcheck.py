@@ -9,6 +9,7 @@ settings; without it, from `REPLICA_HOST` / `REPLICA_PORT`.
 from __future__ import annotations
 
 import os
+import ssl
 import sys
 import urllib.error
 import urllib.request
@@ -33,13 +34,17 @@ def health_url() -> str:
         host = "::1"
     if ":" in host:
         host = f"[{host}]"
-    return f"http://{host}:{os.environ.get('REPLICA_PORT', '8000')}/healthz"
+    scheme = "https" if os.environ.get("REPLICA_TLS_CERT") else "http"
+    return f"{scheme}://{host}:{os.environ.get('REPLICA_PORT', '8000')}/healthz"
 
 
 def main() -> int:
     url = health_url()
     try:
-        with urllib.request.urlopen(url, timeout=TIMEOUT_S) as response:
+        # Under TLS the probe only asks whether the process answers on its own loopback:
+        # the certificate names the public host, not 127.0.0.1, so it is not verified here.
+        context = ssl._create_unverified_context() if url.startswith("https:") else None
+        with urllib.request.urlopen(url, timeout=TIMEOUT_S, context=context) as response:
             status = response.status
     except urllib.error.HTTPError as exc:
         status = exc.code
