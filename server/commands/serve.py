@@ -143,6 +143,10 @@ def run(args: argparse.Namespace) -> int:
         if generated:
             lines.append(f"replica: API token {token}  (the admin account's)")
             lines.append(f"replica: (stored in {token_path(settings)}, mode 0600; shown only now)")
+            lines.append(
+                "replica: add people with `replica users add NAME --role operator`"
+                " (docs/security.md)"
+            )
         elif settings.api_token:
             lines.append("replica: API token from REPLICA_API_TOKEN")
         else:

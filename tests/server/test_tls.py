@@ -87,3 +87,27 @@ def test_the_session_cookie_is_secure_under_tls(tls_server, tmp_path):
         assert r.status_code == 200, r.text
         cookie = r.headers["set-cookie"].lower()
         assert "secure" in cookie and "httponly" in cookie and "samesite=strict" in cookie
+
+
+def test_the_stream_takes_account_tokens_until_revoked(live_server):
+    """`WS /api/v1/stream` with an account's token; a revoked token is refused."""
+    import websockets.sync.client as ws_client
+
+    with httpx.Client(base_url=live_server.url, headers=AUTH, timeout=30) as c:
+        created = c.post("/api/v1/tokens", json={"label": "stream"}).json()
+    url = live_server.url.replace("http://", "ws://") + "/api/v1/stream"
+    with ws_client.connect(f"{url}?token={created['token']}", open_timeout=20) as ws:
+        assert json.loads(ws.recv(timeout=20))["type"] == "state"
+    with httpx.Client(base_url=live_server.url, headers=AUTH, timeout=30) as c:
+        assert c.delete(f"/api/v1/tokens/{created['id']}").status_code == 200
+    with pytest.raises(websockets.exceptions.InvalidStatus) as refused:
+        ws_client.connect(f"{url}?token={created['token']}", open_timeout=20)
+    assert refused.value.response.status_code == 403
+    # A session cookie counts only from a page of this server (Origin).
+    with pytest.raises(websockets.exceptions.InvalidStatus):
+        ws_client.connect(
+            url,
+            open_timeout=20,
+            origin="http://evil.example",
+            additional_headers={"Cookie": "replica_session=whatever-it-is-0123456789"},
+        )
