@@ -138,9 +138,14 @@ def test_an_operator_drives_and_logout_ends_the_session(clear, browser, stack):
         page.get_by_role("button", name="+z", exact=True).click()
         wait_for(lambda: stack.operator_target()[2] > start[2] + 1e-4, 10, "the nudge")
         assert np.allclose(stack.operator_target()[:2], start[:2], atol=1e-6)
+        close = page.get_by_role("button", name="Close gripper", exact=True)
+        wait_for(lambda: close.is_enabled(), 10, "the gripper button")
+        close.click()
+        page.get_by_role("button", name="Release control", exact=True).click()
+        wait_for(lambda: not stack.ui.control.may_command(cid), 10, "control released")
         stack.app.state.security.audit.flush()
         audit = _audit(stack)
-        for action in ("take_control", "engage", "target_source"):
+        for action in ("take_control", "engage", "target_source", "gripper", "release_control"):
             assert ("olivia", action, "ok") in audit, action
         page.goto(f"{stack.base_url}/ui/logout")
         page.wait_for_url(f"{stack.base_url}/ui/login")
