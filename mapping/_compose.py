@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mapping import quat
+from mapping._lbfgsb import forward_step, lbfgsb_scalar, one_blas_thread
 from mapping.steps import ROTATION, TRANSLATION, Steps
 
 SQRT_E_OVER_SQRT2 = math.exp(0.5) / math.sqrt(2.0)
@@ -63,6 +64,20 @@ def _search(cost, hi: float, lo_frac: float = 1e-3) -> tuple[float, float]:
     if ff[j] < f[i]:
         return float(fine[j]), float(ff[j])
     return float(grid[i]), float(f[i])
+
+
+def _search_lbfgsb(cost, hi: float) -> tuple[float, float]:
+    """Minimise cost over [0, hi] as Gao et al.'s code does: scipy's L-BFGS-B from hi / 10
+    with forward-difference derivatives (a local minimum near the start, not the grid's)."""
+
+    def fg(x: float) -> tuple[float, float]:
+        f = float(cost(np.array([x]))[0])
+        h = forward_step(x, 0.0, hi)
+        return f, (float(cost(np.array([x + h]))[0]) - f) / ((x + h) - x)
+
+    with one_blas_thread():
+        rho = lbfgsb_scalar(fg, hi / 10, 0.0, hi)
+    return rho, float(cost(np.array([rho]))[0])
 
 
 def _translation_cost(P, G, c, v):
@@ -122,11 +137,15 @@ def compose(
     tol_rad: float = 0.01,
     backtrack: bool = True,
     stop_on: str = "max",
+    beta: float = 1.0,
+    rho_search: str = "grid",
 ) -> ComposeResult:
     """Run Algorithm 1 from start positions P0 (K, 3) to goals G (K, 3).
 
     `stop_on` picks the position stopping test: `"mean"` (eq. F_position below tol_m, the
     paper's) or `"max"` (every keypoint within tol_m). Steps minimise F_position either way.
+    Each position step moves by `beta` times its vector (its rho bound from the full vector);
+    `rho_search` is `"grid"` (`_search`) or `"lbfgsb"` (`_search_lbfgsb`).
     """
 
     def stop_value(err: np.ndarray) -> float:
@@ -195,7 +214,8 @@ def compose(
             else:
                 ori_stalled = True
         if pos_todo:
-            step = _position_step(P, G, F, err, mu, rotation, center, backtrack)
+            search = _search if rho_search == "grid" else _search_lbfgsb
+            step = _position_step(P, G, F, err, mu, rotation, center, backtrack, beta, search)
             if step is None:
                 pos_stalled = True
             else:
@@ -243,7 +263,7 @@ def compose(
     return res
 
 
-def _position_step(P, G, F, err, mu, rotation, center, backtrack):
+def _position_step(P, G, F, err, mu, rotation, center, backtrack, beta=1.0, search=_search):
     """The best admissible step that lowers F, or None."""
     m = int(np.argmax(err))
     c = P[m].copy()
@@ -253,10 +273,10 @@ def _position_step(P, G, F, err, mu, rotation, center, backtrack):
         return None
     best = None
     hi = mu * SQRT_E_OVER_SQRT2 / nv
-    rho_t, f_t = _search(_translation_cost(P, G, c, v), hi)
-    best = (f_t, TRANSLATION, c, rho_t, v, np.zeros(3))
+    rho_t, f_t = search(_translation_cost(P, G, c, beta * v), hi)
+    best = (f_t, TRANSLATION, c, rho_t, beta * v, np.zeros(3))
     if rotation:
-        rot = _rotation_candidate(P, G, mu, center)
+        rot = _rotation_candidate(P, G, mu, center, beta, search)
         if rot is not None and rot[0] < best[0]:
             best = rot
     bt = 0
@@ -268,11 +288,11 @@ def _position_step(P, G, F, err, mu, rotation, center, backtrack):
         for i in range(_BACKTRACK):
             scale *= 0.5
             vs = v * scale
-            rho_s, f_s = _search(_translation_cost(P, G, c, vs), hi / scale)
+            rho_s, f_s = search(_translation_cost(P, G, c, beta * vs), hi / scale)
             if shrunk is not None and f_s >= shrunk[0]:
                 break
             if f_s < F and (shrunk is None or f_s < shrunk[0]):
-                shrunk = (f_s, TRANSLATION, c, rho_s, vs, np.zeros(3))
+                shrunk = (f_s, TRANSLATION, c, rho_s, beta * vs, np.zeros(3))
                 bt = i + 1
         if shrunk is not None and shrunk[0] < best[0]:
             best = shrunk
@@ -285,7 +305,7 @@ def _position_step(P, G, F, err, mu, rotation, center, backtrack):
     return kind, c, rho, vec, origin, P_new, bt
 
 
-def _rotation_candidate(P, G, mu, center):
+def _rotation_candidate(P, G, mu, center, beta=1.0, search=_search):
     o = P.mean(axis=0) if center == "centroid" else np.zeros(3)
     U = P - o
     E = G - o
@@ -301,8 +321,8 @@ def _rotation_candidate(P, G, mu, center):
     if arc < 1e-12:
         return None
     hi = mu * SQRT_E_OVER_SQRT2 / arc
-    rho, f = _search(_rotation_cost(P, G, c, o, w, th), hi)
-    return (f, ROTATION, c, rho, rvs[i].copy(), o.copy())
+    rho, f = search(_rotation_cost(P, G, c, o, w, beta * th), hi)
+    return (f, ROTATION, c, rho, beta * rvs[i], o.copy())
 
 
 def _apply(P, kind, c, rho, vec, origin):

@@ -118,7 +118,19 @@ def warmup() -> float:
         1e-10,
         1e-13,
     )
+    g = gao()
+    P = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    c, v0, _ = g.worst_keypoint(P, P + 0.1)
+    g.cost_and_derivative(P, P + 0.1, c, v0, 0.5, 0.0, 1.0)
+    g.apply_step(P, c, v0, 0.5)
     from mapping.certified import warmup as warmup_cdiff  # the default method's kernels
 
     warmup_cdiff()
     return time.perf_counter() - t0
+
+
+def gao():
+    """The compiled pieces of `variant="gao"` (mapping._kernels_gao)."""
+    from mapping import _kernels_gao
+
+    return _kernels_gao

@@ -33,9 +33,13 @@ def fit_rdiff(
     backtrack: bool = True,
     stop_on: str = "max",
     center: str = "centroid",
+    beta: float | None = None,
+    rho_search: str | None = None,
 ) -> StepMap:
-    """Fit R-DIFF. Options as `fit_diff`, plus `center`: the orbital rotation's centre,
-    `"centroid"` (of the keypoints entering the step; default) or `"origin"` (world origin)."""
+    """Fit R-DIFF. Options as `fit_diff` (no `variant`: Gao et al.'s code has no rotation),
+    plus `center`: the orbital rotation's centre, `"centroid"` (of the keypoints entering the
+    step; default) or `"origin"` (world origin). `beta` scales the translation and the
+    rotation angle alike (each bound from the full step); `rho_search` applies to both."""
     center = validate.choice("center", center, CENTERS)
     return fit_algorithm1(
         "rdiff",
@@ -51,4 +55,6 @@ def fit_rdiff(
         stop_on=stop_on,
         rotation=True,
         center=center,
+        beta=beta,
+        rho_search=rho_search,
     )

@@ -43,6 +43,9 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "diff:stop-mean": ("diff", {"stop_on": "mean"}),
     "rdiff:stop-mean": ("rdiff", {"stop_on": "mean"}),
     "tadiff:stop-mean": ("tadiff", {"stop_on": "mean"}),
+    # Gao et al.'s own code (beta 0.9, L-BFGS-B, always 100 steps): its `mean_rule_*` columns
+    # read the same fit where the paper stops it (the mean error first below 5 mm)
+    "diff:gao": ("diff", {"variant": "gao"}),
 }
 
 
@@ -161,6 +164,8 @@ def run_method(name: str, envs: list[Any], *, timing: bool = True) -> dict[str, 
             "reversing": q.orientation_reversing,
             "fit_ms": fit_s * 1e3,
         }
+        if "steps_to_mean_tol" in r.details:
+            row |= _mean_rule_columns(m, env)
         if timing and i_env < _TIMED_ENVS:
             p = 0.5 * (np.asarray(env.lo) + np.asarray(env.hi))
             row["eval_us"] = _time_pose(m, p, np.array([1.0, 0.0, 0.0, 0.0]))
@@ -197,10 +202,86 @@ def run_method(name: str, envs: list[Any], *, timing: bool = True) -> dict[str, 
         "fit_ms_median_k_le_8": _median([r["fit_ms"] for r in rows if r["keypoints"] <= 8]),
         "eval_us_median": _median(col("eval_us")),
         "batch_points_per_s": _median(col("batch_points_per_s")),
+        **_mean_rule_summary(rows),
         "failures": failures[:5],
         "internal_errors": internal[:5],
         "per_env": rows,
     }
+
+
+def _mean_rule_columns(m: Any, env: Any) -> dict[str, Any]:
+    """A fixed-step fit read where the paper's rule stops it: the first step whose mean error
+    is below 5 mm (else the last), its error and the max gradient of the map up to there."""
+    import mapping
+    from mapping.steps import StepMap, Steps
+
+    hist = m.report.details["error_history_m"]
+    s = m.report.details["steps_to_mean_tol"]
+    reached = s is not None
+    s = len(hist) - 1 if s is None else s
+    st = m.steps
+    head = Steps(
+        st.kind[:s], st.centre[:s], st.rho[:s], st.vec[:s], st.origin[:s],
+        st.o_centre[: s + 1], st.o_rho[: s + 1], st.o_rotvec[: s + 1],
+    )  # fmt: skip
+    cut = StepMap(method=m.method, src=m.src, dst=m.dst, report=m.report, steps=head)
+    q = mapping.quality(cut, env.lo, env.hi, spacing=env.spacing_m)
+    return {
+        "mean_rule_reached": reached,
+        "mean_rule_steps": s,
+        "mean_rule_error_mm": hist[s] * 1e3,
+        "mean_rule_max_gradient": q.max_gradient,
+    }
+
+
+def _mean_rule_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    rs = [r for r in rows if "mean_rule_steps" in r]
+    if not rs:
+        return {}
+    return {
+        "mean_rule_success_rate": sum(bool(r["mean_rule_reached"]) for r in rs) / len(rs),
+        "mean_rule_steps_mean": float(np.mean([r["mean_rule_steps"] for r in rs])),
+        "mean_rule_error_mean_mm": float(np.mean([r["mean_rule_error_mm"] for r in rs])),
+        "mean_rule_error_max_mm": _max([r["mean_rule_error_mm"] for r in rs]),
+        "mean_rule_max_gradient_median": _median([r["mean_rule_max_gradient"] for r in rs]),
+    }
+
+
+def gao_speed(n_envs: int = 20, n_scipy: int = 3) -> dict[str, Any]:
+    """Fit time of `variant="gao"` at K = 4 and 100 steps (sim2's layouts, no orientations)
+    beside the same loop through scipy `minimize` as their code calls it, in the same run."""
+    import mapping
+    from mapping import gao
+    from server.bench.mapping_protocols import PROTOCOLS
+
+    envs = PROTOCOLS["sim2"].make(0)[:n_envs]
+    mapping.fit("diff", envs[0].src, envs[0].dst, variant="gao")  # compiled, loaded
+    fast, steps, scipy_ms = [], [], []
+    for env in envs:
+        t0 = time.perf_counter()
+        m = mapping.fit("diff", env.src, env.dst, variant="gao", max_iterations=100)
+        fast.append((time.perf_counter() - t0) * 1e3)
+        steps.append(m.report.iterations)
+    for env in envs[:n_scipy]:
+        t0 = time.perf_counter()
+        gao.positions_numpy(env.src, env.dst, 100, 0.6, gao.GAO_BETA)
+        scipy_ms.append((time.perf_counter() - t0) * 1e3)
+    return {
+        "envs": len(envs),
+        "steps_mean": float(np.mean(steps)),
+        "fit_ms_median": _median(fast),
+        "fit_ms_p95": float(np.percentile(fast, 95)),
+        "their_loop_through_scipy_ms_median": _median(scipy_ms),
+        "their_loop_envs": len(scipy_ms),
+    }
+
+
+def _gao_speed_rows(g: dict[str, Any]) -> list[list[Any]]:
+    scipy_ms = g["their_loop_through_scipy_ms_median"]
+    return [
+        ["diff variant=gao", g["envs"], g["steps_mean"], g["fit_ms_median"], g["fit_ms_p95"]],
+        ["their loop via scipy", g["their_loop_envs"], None, scipy_ms, None],
+    ]
 
 
 def speed_section() -> dict[str, Any]:
@@ -232,6 +313,7 @@ def speed_section() -> dict[str, Any]:
             "eval_us_median": _time_pose(m, p, q, calls=2000),
             "batch_points_per_s": _time_batch(m, np.full(3, 0.1), np.full(3, 0.6), n=200_000),
         }
+    out["gao_fit"] = gao_speed()
     return out
 
 
@@ -326,8 +408,17 @@ def run(args: argparse.Namespace) -> int:
                 [
                     [k, v["compositions"], v["eval_us_median"], v["batch_points_per_s"]]
                     for k, v in sp.items()
+                    if k != "gao_fit"
                 ],
                 title="== speed: DIFF maps with orientation ==",
+            )
+        )
+        g = sp["gao_fit"]
+        print(
+            format_table(
+                ["fit", "envs", "steps", "ms (median)", "p95"],
+                _gao_speed_rows(g),
+                title="== speed: DIFF as Gao et al.'s code, K = 4, 100 steps (sim2 layouts) ==",
             )
         )
     results["settings"] = {

@@ -159,13 +159,23 @@ _SIM2_PAPER = {
     "error_max_mm": {"diff": 145.0, "rdiff": 211.0, "tadiff": 4.73},
     "success_rate": {"diff": 0.90, "rdiff": 0.87, "tadiff": 1.00},
     "iterations_mean": {"diff": 39.0, "rdiff": 29.0, "tadiff": 10.0},
+    # Gao et al.'s code read where the paper stops it (server.bench.mapping, `mean_rule_*`)
+    "mean_rule_error_max_mm": {"diff:gao": 145.0},
+    "mean_rule_success_rate": {"diff:gao": 0.90},
+    "mean_rule_steps_mean": {"diff:gao": 39.0},
 }
 _EXP1_PAPER = {
     "error_mean_mm": {"diff": 3.26, "rdiff": 3.36, "tadiff": 2.94},
     "max_gradient_median": {"diff": 44.13, "rdiff": 5.41, "tadiff": 5.39},
     "iterations_mean": {"diff": 88.0, "rdiff": 28.0, "tadiff": 4.0},
+    "mean_rule_error_mean_mm": {"diff:gao": 3.26},
+    "mean_rule_max_gradient_median": {"diff:gao": 44.13},
+    "mean_rule_steps_mean": {"diff:gao": 88.0},
 }
-_SIM1_PAPER = {"error_mean_mm": {"diff": 18.65, "rdiff": 5.58}}  # "Plane 3"
+_SIM1_PAPER = {  # "Plane 3"
+    "error_mean_mm": {"diff": 18.65, "rdiff": 5.58},
+    "mean_rule_error_mean_mm": {"diff:gao": 18.65},
+}
 
 PROTOCOLS: dict[str, Protocol] = {
     "sim1": Protocol(
