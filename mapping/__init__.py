@@ -8,7 +8,7 @@
 See mapping/README.md.
 """
 
-from mapping._kernels import warmup
+from mapping._warmup import warmup
 from mapping.api import METHODS, fit
 from mapping.auto import choose_method
 from mapping.base import FitReport, Map

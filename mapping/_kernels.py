@@ -1,38 +1,52 @@
-"""Compiled evaluation of step maps, loaded lazily.
+"""The one way to the compiled (numba) kernels: switched here, imported lazily from here.
 
-`mapping._kernels_impl` (numba, `cache=True`) is imported on the first call that needs it, not
-when `mapping` is imported; `warmup()` compiles everything ahead of time (the server calls it
-at start-up so the control loop never waits for the compiler). `REPLICA_MAPPING_NUMBA=0`, or
-`set_enabled(False)`, selects the numpy reference paths instead (also used if numba is
-missing).
+Three kernel modules hold numba-compilable code, each function decorated with this module's
+`njit` (numba's `njit(cache=True)`, or the identity when numba is off): `_kernels_steps` (step
+maps: DIFF, R-DIFF, TA-DIFF evaluation, TA-DIFF's minimiser), `_kernels_cdiff` (the certified
+map) and `_kernels_gao` (DIFF as Gao et al.'s code). Nothing imports them but the accessors
+below (`steps()`, `cdiff()`, `gao()`), so `import mapping` loads neither numba nor the
+kernels, and they are compiled (or loaded from numba's on-disk cache) on first use;
+`mapping.warmup()` does that ahead of time. `REPLICA_MAPPING_NUMBA=0`, or `set_enabled(False)`,
+selects the numpy reference paths instead (also used if numba is missing); `python(module)`
+gives a kernel module's functions as plain Python (the certified map's numba-free path).
+This module imports nothing from `mapping`: the kernels sit below everything else.
 """
 
 from __future__ import annotations
 
+import importlib
 import os
-from types import ModuleType
+from collections.abc import Callable
+from types import ModuleType, SimpleNamespace
+from typing import Any
 
 import numpy as np
 
 NO_PREFIX = np.zeros(0)
 
-_impl: ModuleType | None = None
 _enabled: bool | None = None
+_numba: bool | None = None
 
 
-def enabled() -> bool:
-    global _enabled
-    if _enabled is None:
+def _numba_wanted() -> bool:
+    """numba importable and not switched off by `REPLICA_MAPPING_NUMBA=0`."""
+    global _numba
+    if _numba is None:
         if os.environ.get("REPLICA_MAPPING_NUMBA", "1").strip().lower() in ("0", "false", "no"):
-            _enabled = False
+            _numba = False
         else:
             try:
                 import numba  # noqa: F401
             except ImportError:  # pragma: no cover - numba is a dependency
-                _enabled = False
+                _numba = False
             else:
-                _enabled = True
-    return _enabled
+                _numba = True
+    return _numba
+
+
+def enabled() -> bool:
+    """Whether maps and fits use the compiled kernels (else the numpy reference paths)."""
+    return _numba_wanted() if _enabled is None else _enabled
 
 
 def set_enabled(flag: bool) -> None:
@@ -41,96 +55,52 @@ def set_enabled(flag: bool) -> None:
     _enabled = bool(flag)
 
 
-def impl() -> ModuleType:
-    global _impl
-    if _impl is None:
-        from mapping import _kernels_impl
+def njit(*args: Any, **options: Any) -> Any:
+    """`numba.njit(cache=True, **options)` when numba is there (and not switched off by the
+    environment), else the function itself (plain Python). Used bare (`@njit`) or with
+    options. `set_enabled` does not change it: it picks which path callers take."""
+    if _numba_wanted():
+        import numba
 
-        _impl = _kernels_impl
-    return _impl
+        jit = numba.njit(cache=True, **options)
+    else:
 
+        def jit(f: Callable[..., Any]) -> Callable[..., Any]:
+            return f
 
-def position_batch(*args):
-    return impl().position_batch(*args)
-
-
-def position_one(*args):
-    return impl().position_one(*args)
-
-
-def jacobian_batch(*args):
-    return impl().jacobian_batch(*args)
+    if len(args) == 1 and callable(args[0]) and not options:
+        return jit(args[0])
+    return jit
 
 
-def orientation_batch(*args):
-    return impl().orientation_batch(*args)
+def _module(name: str) -> ModuleType:
+    return importlib.import_module(f"mapping._kernels_{name}")
 
 
-def pose_one(*args):
-    return impl().pose_one(*args)
+def steps() -> ModuleType:
+    """Step-map kernels (`mapping._kernels_steps`)."""
+    return _module("steps")
 
 
-def ta_objective(A, W, G, eps2):
-    return impl().ta_objective(A, W, G, eps2)
+def cdiff() -> ModuleType:
+    """Certified-map kernels (`mapping._kernels_cdiff`)."""
+    return _module("cdiff")
 
 
-def ta_minimize(*args):
-    return impl().ta_minimize(*args)
+def gao() -> ModuleType:
+    """The compiled pieces of `variant="gao"` (`mapping._kernels_gao`)."""
+    return _module("gao")
 
 
-def warmup() -> float:
-    """Compile (or load from the on-disk cache) every kernel; returns the seconds it took."""
-    import time
-
-    t0 = time.perf_counter()
-    if not enabled():
-        return 0.0
-    k = impl()
-    z3 = np.zeros((1, 3))
-    args = (
-        np.zeros(1, dtype=np.int64),
-        z3,
-        np.ones(1),
-        z3,
-        z3,
-        z3,
-        np.zeros(1),
-        z3,
-        np.ones(1),
-        z3,
-        np.zeros(1),
+def python(module: ModuleType) -> SimpleNamespace:
+    """A kernel module's public functions as plain Python (`py_func` of the compiled ones;
+    their helpers stay compiled when numba is on)."""
+    return SimpleNamespace(
+        **{
+            name: getattr(f, "py_func", f)
+            for name, f in vars(module).items()
+            if not name.startswith("_")
+            and callable(f)
+            and getattr(f, "__module__", None) in (module.__name__, None)
+        }
     )
-    for pre in (NO_PREFIX, np.concatenate([[1.0], np.zeros(6), np.eye(3).ravel(), [0, 0, 1]])):
-        k.position_batch(z3, *args, pre)
-        k.position_one(z3[0], *args, pre)
-        k.jacobian_batch(z3, *args, pre)
-        k.orientation_batch(z3, np.array([[1.0, 0, 0, 0]]), *args, pre)
-        k.pose_one(z3[0], np.array([1.0, 0, 0, 0]), *args, pre)
-    k.ta_objective(np.ones(9), np.ones((4, 3)), np.ones((4, 3)), 1e-12)
-    k.ta_minimize(
-        np.ones(9),
-        np.zeros(9),
-        2 * np.ones(9),
-        np.ones((4, 3)),
-        np.ones((4, 3)),
-        1e-12,
-        2,
-        1e-10,
-        1e-13,
-    )
-    g = gao()
-    P = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
-    c, v0, _ = g.worst_keypoint(P, P + 0.1)
-    g.cost_and_derivative(P, P + 0.1, c, v0, 0.5, 0.0, 1.0)
-    g.apply_step(P, c, v0, 0.5)
-    from mapping.certified import warmup as warmup_cdiff  # the default method's kernels
-
-    warmup_cdiff()
-    return time.perf_counter() - t0
-
-
-def gao():
-    """The compiled pieces of `variant="gao"` (mapping._kernels_gao)."""
-    from mapping import _kernels_gao
-
-    return _kernels_gao

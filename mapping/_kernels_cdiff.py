@@ -1,9 +1,9 @@
 """Compiled kernels of the certified map (numba), built lazily on first use.
 
-The functions below are plain Python over numpy arrays written in the subset numba compiles;
-`kernels()` wraps them with `numba.njit(cache=True)` the first time a map needs them (never
-at import: importing numba alone costs ~0.3 s). `mapping.certified` keeps an independent,
-vectorised numpy reference of every evaluation and the tests check one against the other.
+Reached only through `mapping._kernels.cdiff()` (imported, and compiled or loaded from numba's
+cache, on first use; `mapping._kernels.python(...)` gives the plain-Python versions).
+`mapping.cdiff.reference` keeps an independent, vectorised numpy reference of every evaluation
+and the tests check one against the other.
 
 Layout of a map's steps (S steps, K centres each): `C (S, K, 3)` centres [m], `W (S, K, 3)`
 weights [m], `c2 (S,)` = 1 / (2 sigma^2) [1/m^2]. Step s maps y -> y + sum_i W[s, i]
@@ -13,15 +13,14 @@ exp(-c2[s] |y - C[s, i]|^2).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from typing import Any
 
 import numpy as np
 
-_COMPILED: dict[str, Callable[..., Any]] = {}
+from mapping._kernels import njit
 
 
 # -- evaluation -------------------------------------------------------------------------------
+@njit
 def _step_disp(
     y0: float,
     y1: float,
@@ -59,6 +58,7 @@ def _step_disp(
     return d0, d1, d2
 
 
+@njit
 def _add_outer(
     u0: float, u1: float, u2: float, g0: float, g1: float, g2: float, D: np.ndarray
 ) -> None:
@@ -74,6 +74,7 @@ def _add_outer(
     D[2, 2] += u2 * g2
 
 
+@njit
 def _swirl(
     y0: float,
     y1: float,
@@ -124,6 +125,7 @@ def _swirl(
     return Sw[j, 0] + r0, Sw[j, 1] + r1, Sw[j, 2] + r2_
 
 
+@njit
 def _gaussian_angle(z: float, r2: float, Sw: np.ndarray, j: int) -> tuple[float, float, float]:
     """theta = theta0 exp(-c_rho D - c_q D^2 - c_z z^2), D = rho^2 - r0^2, and grad theta =
     ga e + gz w: -2 theta (a e + (c_z - a) z w) with a = c_rho + 2 c_q D (grad rho^2 = 2 (e -
@@ -137,6 +139,7 @@ def _gaussian_angle(z: float, r2: float, Sw: np.ndarray, j: int) -> tuple[float,
     return th, -2.0 * th * ar, -2.0 * th * (cz - ar) * z
 
 
+@njit
 def _ramp(t: float, edge: float) -> tuple[float, float]:
     """The hyperbolic swirl's profile h(t) and h'(t): 1 for t <= 0, 0 for t >= 1, between them
     a ramp of constant slope -1 / (1 - edge) with quadratic ends of width edge (C^1)."""
@@ -153,6 +156,7 @@ def _ramp(t: float, edge: float) -> tuple[float, float]:
     return 0.0, 0.0
 
 
+@njit
 def _hyperbolic_angle(
     z: float, r2: float, Sw: np.ndarray, j: int, want_grad: bool
 ) -> tuple[float, float, float]:
@@ -191,6 +195,7 @@ def _hyperbolic_angle(
     return th, ga, f * z / (rc * rho) - ga * z
 
 
+@njit
 def _rotation_matrix(c: float, sn: float, w0: float, w1: float, w2: float, D: np.ndarray) -> None:
     """D = R(theta, w) = c I + s [w]x + (1 - c) w w^T."""
     D[0, 0] = c + (1.0 - c) * w0 * w0
@@ -204,6 +209,7 @@ def _rotation_matrix(c: float, sn: float, w0: float, w1: float, w2: float, D: np
     D[2, 2] = c + (1.0 - c) * w2 * w2
 
 
+@njit
 def _add_shear(
     r0: float,
     r1: float,
@@ -220,6 +226,7 @@ def _add_shear(
     _add_outer(w1 * r2 - w2 * r1, w2 * r0 - w0 * r2, w0 * r1 - w1 * r0, g0, g1, g2, D)
 
 
+@njit
 def eval_points(
     X: np.ndarray,
     A: np.ndarray,
@@ -282,6 +289,7 @@ def eval_points(
                     J[n, a, c] = M[a, c]
 
 
+@njit
 def max_gradient(
     X: np.ndarray,
     A: np.ndarray,
@@ -295,6 +303,7 @@ def max_gradient(
     return max_gradient_until(X, A, b, Sw, C, W, c2, math.inf)
 
 
+@njit
 def eval_rotvec(X: np.ndarray, P: np.ndarray, Om: np.ndarray, c2: float, out: np.ndarray) -> None:
     """Rotation-vector field out (N, 3) = sum_i Om[i] exp(-c2 |x - P[i]|^2) at X (N, 3)."""
     for n in range(X.shape[0]):
@@ -314,6 +323,7 @@ def eval_rotvec(X: np.ndarray, P: np.ndarray, Om: np.ndarray, c2: float, out: np
         out[n, 2] = r2
 
 
+@njit
 def eval_orientation(
     X: np.ndarray,
     Q: np.ndarray,
@@ -351,6 +361,7 @@ def eval_orientation(
         out[n, 3] = oz / nrm
 
 
+@njit
 def pose_one(
     p: np.ndarray,
     q: np.ndarray,
@@ -399,6 +410,7 @@ def pose_one(
     return True
 
 
+@njit
 def invert_points(
     Y: np.ndarray,
     Ainv: np.ndarray,
@@ -492,6 +504,7 @@ def invert_points(
 
 
 # -- the Lipschitz certificate ----------------------------------------------------------------
+@njit
 def sym_eigmax(a00: float, a11: float, a22: float, a01: float, a02: float, a12: float) -> float:
     """Largest eigenvalue of a symmetric positive semi-definite 3x3 matrix (closed form)."""
     p1 = a01 * a01 + a02 * a02 + a12 * a12
@@ -520,6 +533,7 @@ def sym_eigmax(a00: float, a11: float, a22: float, a01: float, a02: float, a12: 
     return max(lam, max(a00, max(a11, a22)), 0.0)
 
 
+@njit
 def spectral_norm3(D: np.ndarray) -> float:
     """Largest singular value of a 3x3 matrix, rounded up by a relative 1e-12."""
     a00 = D[0, 0] * D[0, 0] + D[1, 0] * D[1, 0] + D[2, 0] * D[2, 0]
@@ -531,6 +545,7 @@ def spectral_norm3(D: np.ndarray) -> float:
     return math.sqrt(sym_eigmax(a00, a11, a22, a01, a02, a12)) * (1.0 + 1e-12)
 
 
+@njit
 def _third_envelope(r: float, sigma: float) -> float:
     """sup_{s >= r} of a bound of the third derivative of exp(-s^2 / (2 sigma^2)) at radius s.
 
@@ -542,6 +557,7 @@ def _third_envelope(r: float, sigma: float) -> float:
     return math.exp(-0.5 * u * u) * (u * u * u + 3.0 * u) / (sigma * sigma * sigma)
 
 
+@njit
 def _fourth_envelope(r: float, sigma: float) -> float:
     """sup_{s >= r} of a bound of the fourth derivative of the kernel at radius s.
 
@@ -556,6 +572,7 @@ def _fourth_envelope(r: float, sigma: float) -> float:
     return math.exp(-0.5 * u2) * (u2 * u2 + 6.0 * u2 + 3.0) / (sigma * sigma * sigma * sigma)
 
 
+@njit
 def _box_bound(
     bx: np.ndarray,
     bu: np.ndarray,
@@ -729,6 +746,7 @@ def _box_bound(
     return val
 
 
+@njit
 def lipschitz_sample(C: np.ndarray, W: np.ndarray, sigma: float) -> float:
     """A fast estimate (a sampled value, no bound) of Lip(d), for ranking candidate fits:
     max ||Dd|| over each centre and 26 points at distance sigma around it."""
@@ -757,6 +775,7 @@ def lipschitz_sample(C: np.ndarray, W: np.ndarray, sigma: float) -> float:
     return best
 
 
+@njit
 def chol_solve(A: np.ndarray, R: np.ndarray, X: np.ndarray) -> float:
     """Solve A X = R (A (K, K) symmetric positive definite, R (K, 3)) by Cholesky, in place of
     LAPACK (whose threads stall on a loaded machine for these small systems). Returns the
@@ -791,6 +810,7 @@ def chol_solve(A: np.ndarray, R: np.ndarray, X: np.ndarray) -> float:
     return pmin
 
 
+@njit
 def lipschitz_bound(
     C: np.ndarray, W: np.ndarray, sigma: float, rel_tol: float, enough: float, max_boxes: int
 ) -> tuple[float, float, int]:
@@ -918,6 +938,7 @@ def lipschitz_bound(
 
 
 # -- candidate ranking ------------------------------------------------------------------------
+@njit
 def nn_scale(Q: np.ndarray) -> float:
     """Median nearest-neighbour distance of the points Q (K >= 2, 3)."""
     K = Q.shape[0]
@@ -938,6 +959,7 @@ def nn_scale(Q: np.ndarray) -> float:
     return 0.5 * (dmin[h - 1] + dmin[h])
 
 
+@njit
 def _residuals(G: np.ndarray, Q: np.ndarray, R: np.ndarray) -> float:
     """R <- G - Q (K, 3); the largest residual norm [m]."""
     err = 0.0
@@ -952,6 +974,7 @@ def _residuals(G: np.ndarray, Q: np.ndarray, R: np.ndarray) -> float:
     return err
 
 
+@njit
 def _kernel_matrix(Q: np.ndarray, sigma: float, Kmat: np.ndarray) -> None:
     """Kmat <- the Gaussian kernel matrix (K, K) of width sigma [m] at the centres Q."""
     K = Q.shape[0]
@@ -964,6 +987,7 @@ def _kernel_matrix(Q: np.ndarray, sigma: float, Kmat: np.ndarray) -> None:
             Kmat[i, j] = math.exp(-(e0 * e0 + e1 * e1 + e2 * e2) / den)
 
 
+@njit
 def _store_step(Q: np.ndarray, Wt: np.ndarray, t: float, C: np.ndarray, W: np.ndarray) -> None:
     """A step's centres C <- Q and weights W <- t Wt (K, 3)."""
     for i in range(Q.shape[0]):
@@ -972,6 +996,7 @@ def _store_step(Q: np.ndarray, Wt: np.ndarray, t: float, C: np.ndarray, W: np.nd
             W[i, a] = t * Wt[i, a]
 
 
+@njit
 def _advance(Kmat: np.ndarray, W: np.ndarray, Q: np.ndarray) -> None:
     """Q <- Q + Kmat W: the keypoints moved by the step with weights W (K, 3)."""
     K = Q.shape[0]
@@ -997,6 +1022,7 @@ _CONVERGED = 3
 _STOP = 4
 
 
+@njit
 def _next_weights(
     G: np.ndarray,
     Q: np.ndarray,
@@ -1033,6 +1059,7 @@ def _next_weights(
     return _PROCEED, sigma
 
 
+@njit
 def fit_sampled(
     Q0: np.ndarray,
     G: np.ndarray,
@@ -1077,6 +1104,7 @@ def fit_sampled(
     return 0, S, converged, max_gradient_until(X, A, b, Sw, Cb[:S], Wb[:S], c2b[:S], g_stop)
 
 
+@njit
 def max_gradient_until(
     X: np.ndarray,
     A: np.ndarray,
@@ -1103,6 +1131,7 @@ def max_gradient_until(
     return g
 
 
+@njit
 def ring_scores(
     Q: np.ndarray,
     G: np.ndarray,
@@ -1188,6 +1217,7 @@ def ring_scores(
         out[n] = (0.5 * sh + math.sqrt(1.0 + 0.25 * sh * sh)) * math.sqrt(rest2)
 
 
+@njit
 def ring_candidates(
     o: np.ndarray,
     uh: np.ndarray,
@@ -1221,6 +1251,7 @@ def ring_candidates(
                     n += 1
 
 
+@njit
 def fit_steps(
     Q0: np.ndarray,
     G: np.ndarray,
@@ -1287,6 +1318,7 @@ def fit_steps(
     return 0, S, converged
 
 
+@njit
 def crossing_pair(Q: np.ndarray, G: np.ndarray) -> tuple[int, int, float]:
     """The keypoint pair whose straight paths Q -> G come closest, relative to their
     distance (`certified._uncrossing_swirls`): (i, j, severity), the first minimum in row-major
@@ -1325,65 +1357,3 @@ def crossing_pair(Q: np.ndarray, G: np.ndarray) -> tuple[int, int, float]:
                 bi = i
                 bj = j
     return bi, bj, best
-
-
-_NAMES = (
-    "eval_points",
-    "eval_orientation",
-    "invert_points",
-    "lipschitz_bound",
-    "lipschitz_sample",
-    "max_gradient",
-    "pose_one",
-    "chol_solve",
-    "fit_sampled",
-    "nn_scale",
-    "ring_scores",
-    "max_gradient_until",
-    "ring_candidates",
-    "fit_steps",
-    "crossing_pair",
-)
-_HELPERS = (
-    "_add_outer",
-    "_next_weights",
-    "_residuals",
-    "_kernel_matrix",
-    "_store_step",
-    "_advance",
-    "_step_disp",
-    "_ramp",
-    "_rotation_matrix",
-    "_add_shear",
-    "_gaussian_angle",
-    "_hyperbolic_angle",
-    "_swirl",
-    "eval_rotvec",
-    "sym_eigmax",
-    "spectral_norm3",
-    "_third_envelope",
-    "_fourth_envelope",
-    "_box_bound",
-)
-
-
-def kernels() -> dict[str, Callable[..., Any]]:
-    """The compiled kernels by name (compiled, or loaded from numba's cache, on first call)."""
-    if not _COMPILED:
-        import numba
-
-        g = globals()
-        # helpers first: the jitted entry points resolve them from this module's globals
-        for name in _HELPERS + _NAMES:
-            g[name] = numba.njit(cache=True)(g[name])
-        for name in _NAMES:
-            _COMPILED[name] = g[name]
-    return _COMPILED
-
-
-def python_kernels() -> dict[str, Callable[..., Any]]:
-    """The same kernels run as plain Python (slow; for tests and as a numba-free fallback)."""
-    if _COMPILED:
-        return {name: _COMPILED[name].py_func for name in _NAMES}  # type: ignore[attr-defined]
-    g = globals()
-    return {name: g[name] for name in _NAMES}

@@ -15,14 +15,13 @@ from __future__ import annotations
 
 import math
 
-from numba import njit
-
+from mapping._kernels import njit
 from mapping._lbfgsb import forward_step
 
-_forward_step = njit(cache=True)(forward_step)
+_forward_step = njit(forward_step)
 
 
-@njit(cache=True)
+@njit
 def cost(P, G, c, vb, rho):
     """Gao et al.'s `pos_cost_fun`: mean distance to the goals after the step."""
     K = P.shape[0]
@@ -41,7 +40,7 @@ def cost(P, G, c, vb, rho):
     return tot / K
 
 
-@njit(cache=True)
+@njit
 def cost_and_derivative(P, G, c, vb, x, lo, hi):
     """Cost and scipy's forward-difference derivative at x (bounds lo < hi)."""
     f = cost(P, G, c, vb, x)
@@ -50,7 +49,7 @@ def cost_and_derivative(P, G, c, vb, x, lo, hi):
     return f, (f1 - f) / ((x + h) - x)
 
 
-@njit(cache=True)
+@njit
 def worst_keypoint(P, G):
     """Their choice of step: the keypoint with the largest squared error (first on ties),
     its position and the vector to its goal, and that vector's length."""
@@ -69,7 +68,7 @@ def worst_keypoint(P, G):
     return c, v0, math.sqrt(v0[0] * v0[0] + v0[1] * v0[1] + v0[2] * v0[2])
 
 
-@njit(cache=True)
+@njit
 def apply_step(P, c, vb, rho):
     """`P += exp(-rho^2 |P - c|^2) vb`, in place, as their update computes it."""
     nr2 = -(rho * rho)

@@ -38,7 +38,6 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mapping import _kernels, quat, validate
-from mapping import _kernels_cdiff as _kc
 from mapping._report import measured_report
 from mapping.base import FitReport, Map
 from mapping.errors import MappingError
@@ -418,7 +417,7 @@ class CertifiedMap(Map):
         P = np.ascontiguousarray(P, dtype=float)
         Y = np.empty_like(P)
         J = np.empty((P.shape[0] if want_jac else 0, 3, 3))
-        _kc.kernels()["eval_points"](
+        _kernels.cdiff().eval_points(
             P, self.M, self.b, self.Sw, self.C, self.W, self.c2, want_jac, Y, J
         )
         return Y, J
@@ -436,7 +435,7 @@ class CertifiedMap(Map):
         if not _kernels.enabled():
             return orientation_numpy(P, Q, cen, om, c2, q0)
         out = np.empty((P.shape[0], 4))
-        _kc.kernels()["eval_orientation"](
+        _kernels.cdiff().eval_orientation(
             np.ascontiguousarray(P, dtype=float),
             np.ascontiguousarray(Q, dtype=float),
             cen,
@@ -491,7 +490,7 @@ class CertifiedMap(Map):
                 self._ori is not None,
             )
             self.__dict__["_pose_args_cache"] = args
-            self.__dict__["_pose_kernel"] = _kc.kernels()["pose_one"]
+            self.__dict__["_pose_kernel"] = _kernels.cdiff().pose_one
         return args
 
     def reference(self, P: np.ndarray, Q: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
@@ -520,8 +519,8 @@ class CertifiedMap(Map):
         validate.count("max_iterations", max_iterations, minimum=1)
         X = np.empty_like(Y)
         tol = 1e-13
-        kern = _kc.kernels() if _kernels.enabled() else _kc.python_kernels()
-        failed = kern["invert_points"](
+        kern = _kernels.cdiff() if _kernels.enabled() else _kernels.python(_kernels.cdiff())
+        failed = kern.invert_points(
             np.ascontiguousarray(Y),
             self.Minv,
             self.b,
@@ -810,7 +809,7 @@ def _certified_fast(kern, P, G, Mb, w, *, mu, tol_m, max_iterations, rel_tol) ->
     n = min(max_iterations, _RANK_STEPS)
     Cb, Wb = np.empty((n, K, 3)), np.empty((n, K, 3))
     sb, Lb, seenb = np.empty(n), np.empty(n), np.empty(n)
-    status, S, conv = kern["fit_steps"](
+    status, S, conv = kern.fit_steps(
         _frame_points(P, M, b, Sw),
         np.ascontiguousarray(G),
         float(w),
@@ -1138,11 +1137,11 @@ def _ring_swirl(Q: np.ndarray, G: np.ndarray, i: int, j: int) -> np.ndarray | No
     if axes is None:
         return None
     o, uh, r0, w, ang = axes
-    kern = _kc.kernels()
+    kern = _kernels.cdiff()
     prm = np.empty((len(ang) * len(_RING_WIDTHS) ** 2 * len(_RING_LIFTS), 5))
-    kern["ring_candidates"](o, uh, r0, w, ang, _RING_WIDTHS_A, _RING_LIFTS_A, prm)
+    kern.ring_candidates(o, uh, r0, w, ang, _RING_WIDTHS_A, _RING_LIFTS_A, prm)
     score = np.empty(prm.shape[0])
-    kern["ring_scores"](Q, G, o, w, *prm.T.copy(), r0, score)
+    kern.ring_scores(Q, G, o, w, *prm.T.copy(), r0, score)
     n = int(np.argmin(score))
     return np.concatenate([o, w[n // (prm.shape[0] // len(ang))], prm[n], np.zeros(3)])
 
@@ -1181,13 +1180,13 @@ def _uncrossing_swirls(
     out = []
     fast = _kernels.enabled()
     if fast:
-        kern = _kc.kernels()
+        kern = _kernels.cdiff()
         G = np.ascontiguousarray(G)
     for n_round in range(max_swirls):
         if n_round == 0 and first is not None:
             i, j = first
         elif fast:
-            i, j, sev_ij = kern["crossing_pair"](np.ascontiguousarray(Q), G)
+            i, j, sev_ij = kern.crossing_pair(np.ascontiguousarray(Q), G)
             if sev_ij >= _CROSSING:
                 break
         else:
@@ -1236,7 +1235,7 @@ def _apply_swirls(Q: np.ndarray, Sw: np.ndarray) -> np.ndarray:
     Q = np.ascontiguousarray(Q, dtype=float)
     Y = np.empty_like(Q)
     none = np.zeros((0, Q.shape[0], 3))
-    _kc.kernels()["eval_points"](
+    _kernels.cdiff().eval_points(
         Q, _EYE, _ZERO3, as_swirls(Sw), none, none, np.zeros(0), False, Y, _NO_JAC
     )
     return Y
@@ -1268,7 +1267,7 @@ def _estimate_points(P: np.ndarray) -> np.ndarray:
 
 def _gradient_estimate(m: CertifiedMap, X: np.ndarray) -> float:
     if _kernels.enabled():
-        return float(_kc.kernels()["max_gradient"](X, m.M, m.b, m.Sw, m.C, m.W, m.c2))
+        return float(_kernels.cdiff().max_gradient(X, m.M, m.b, m.Sw, m.C, m.W, m.c2))
     J = m._jacobian(X)
     return float(np.linalg.norm(J, 2, axis=(1, 2)).max())
 
@@ -1338,8 +1337,8 @@ def fit_cdiff(
     limit = None if max_gradient is None else validate.positive("max_gradient", max_gradient)
     orientation_width = validate.positive("orientation_width", orientation_width)
     rel_tol = validate.positive("lipschitz_rel_tol", lipschitz_rel_tol)
-    kern = _kc.kernels() if _kernels.enabled() else _kc.python_kernels()
-    lip, sample = kern["lipschitz_bound"], kern["lipschitz_sample"]
+    kern = _kernels.cdiff() if _kernels.enabled() else _kernels.python(_kernels.cdiff())
+    lip, sample = kern.lipschitz_bound, kern.lipschitz_sample
 
     def certified(Q: np.ndarray, W: np.ndarray, sigma: float) -> tuple[float, float]:
         upper, seen, _ = lip(Q, W, sigma, rel_tol, mu, _MAX_BOXES)
@@ -1393,7 +1392,7 @@ def fit_cdiff(
                 tol_m=tol_m,
                 max_iterations=max_iterations,
                 bound=bound,
-                chol=kern["chol_solve"],
+                chol=kern.chol_solve,
             )
         m = _build(P, G, st, rel_tol, blank, ori)
         return m, st, _gradient_estimate(m, X)
@@ -1619,7 +1618,7 @@ def _rank_fast(kern, Q0, G, Mb, w, mu, tol_m, max_iterations, X, bufs, stop=math
     and `_gradient_estimate`; abandoned above `stop`, see `_rank`), or None when it needs
     the numpy path (a nearly singular kernel matrix, or more steps than the buffers hold)."""
     M, b, Sw = Mb
-    status, _, conv, g = kern["fit_sampled"](
+    status, _, conv, g = kern.fit_sampled(
         Q0, G, float(w), mu, tol_m, max_iterations, _MIN_STEP, X, M, b, as_swirls(Sw), *bufs, stop
     )
     return None if status else (bool(conv), float(g))

@@ -266,31 +266,31 @@ class StepMap(Map):
 
     def _position(self, P: np.ndarray) -> np.ndarray:
         if _kernels.enabled():
-            return _kernels.position_batch(np.ascontiguousarray(P), *self._pack())
+            return _kernels.steps().position_batch(np.ascontiguousarray(P), *self._pack())
         return self._position_numpy(P)
 
     def _jacobian(self, P: np.ndarray) -> np.ndarray:
         if _kernels.enabled():
-            return _kernels.jacobian_batch(np.ascontiguousarray(P), *self._pack())
+            return _kernels.steps().jacobian_batch(np.ascontiguousarray(P), *self._pack())
         return self._jacobian_numpy(P)
 
     def _orientation(self, P: np.ndarray, Q: np.ndarray) -> np.ndarray:
         if not self.has_orientation and self.prefix is None:
             return Q
         if _kernels.enabled():
-            return _kernels.orientation_batch(
+            return _kernels.steps().orientation_batch(
                 np.ascontiguousarray(P), np.ascontiguousarray(Q), *self._pack()
             )
         return self._orientation_numpy(P, Q)
 
     def _position1(self, p: np.ndarray) -> np.ndarray:
         if _kernels.enabled():
-            return _kernels.position_one(p, *self._pack())
+            return _kernels.steps().position_one(p, *self._pack())
         return self._position_numpy(p[None, :])[0]
 
     def _pose1(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if _kernels.enabled():
-            return _kernels.pose_one(p, q, *self._pack())
+            return _kernels.steps().pose_one(p, q, *self._pack())
         P = p[None, :]
         return self._position_numpy(P)[0], self._orientation_numpy(P, q[None, :])[0]
 

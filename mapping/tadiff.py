@@ -202,7 +202,7 @@ def fit_twisted_affine(
             for A0 in starts:
                 A0 = np.clip(A0, _LO, _HI)
                 if use_kernel:
-                    x, f, nfev = _kernels.ta_minimize(
+                    x, f, nfev = _kernels.steps().ta_minimize(
                         A0, _LO, _HI, W, Gc, _EPS2, maxiter, 1e-10, 1e-10
                     )
                 else:

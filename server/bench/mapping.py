@@ -381,12 +381,11 @@ def _table(name: str, desc: str, res: dict[str, Any], paper: dict[str, dict[str,
 
 def run(args: argparse.Namespace) -> int:
     import mapping
-    from mapping import _kernels
     from server.bench.mapping_protocols import PROTOCOLS
 
     protocols = _split(args.protocols, list(PROTOCOLS), "protocols")
     methods = _split(args.methods, [*mapping.METHODS, *VARIANTS], "methods")
-    warm = _kernels.warmup()
+    warm = mapping.warmup()
     results: dict[str, Any] = {"protocols": {}, "paper": {}, "descriptions": {}}
     for name in protocols:
         proto = PROTOCOLS[name]

@@ -10,7 +10,6 @@ import pytest
 
 import mapping
 from mapping import _kernels, quat
-from mapping import _kernels_cdiff as kc
 from mapping import certified as cd
 
 MU, TOL, ITERS, REL = 0.9, 1e-5, 100, 0.25
@@ -40,12 +39,12 @@ def _frames(P: np.ndarray, G: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, 
 
 
 def _sampled(Q, W, sigma):
-    v = kc.kernels()["lipschitz_sample"](Q, W, sigma)
+    v = _kernels.cdiff().lipschitz_sample(Q, W, sigma)
     return v, v
 
 
 def _certified(Q, W, sigma):
-    upper, seen, _ = kc.kernels()["lipschitz_bound"](Q, W, sigma, REL, MU, cd._MAX_BOXES)
+    upper, seen, _ = _kernels.cdiff().lipschitz_bound(Q, W, sigma, REL, MU, cd._MAX_BOXES)
     crude = float(np.sqrt((W**2).sum(1)).sum()) * math.exp(-0.5) / sigma * (1 + 1e-12)
     return min(upper, crude), seen
 
@@ -60,7 +59,7 @@ def _numpy_steps(P, G, Mb, w, bound):
         tol_m=TOL,
         max_iterations=ITERS,
         bound=bound,
-        chol=kc.kernels()["chol_solve"],
+        chol=_kernels.cdiff().chol_solve,
     )
 
 
@@ -76,7 +75,7 @@ def _numpy_rank_fit(P, G, Mb, w, X):
 def test_fit_sampled_equals_the_numpy_ranking_fit(seed: int, K: int) -> None:
     P, G = _swap_problem(seed, K)
     X = cd._estimate_points(P)
-    kern = kc.kernels()
+    kern = _kernels.cdiff()
     bufs = cd._rank_buffers(K, ITERS)
     n = 0
     for Mb in _frames(P, G):
@@ -105,7 +104,7 @@ def test_fit_sampled_equals_the_numpy_ranking_fit(seed: int, K: int) -> None:
 @pytest.mark.parametrize("seed, K", [(0, 5), (2, 8), (4, 4), (5, 12)])
 def test_fit_certified_equals_the_numpy_certified_fit(seed: int, K: int) -> None:
     P, G = _swap_problem(seed, K)
-    kern = kc.kernels()
+    kern = _kernels.cdiff()
     for Mb in _frames(P, G)[:3]:
         for w in (1.0, 0.5):
             ref = _numpy_steps(P, G, Mb, w, _certified)
@@ -132,14 +131,14 @@ def test_ring_kernels_equal_the_numpy_ring_search(seed: int) -> None:
     rc = cd._ring_candidates(Q, G, i, j)
     assert rc is not None
     ref = cd._ring_scores_numpy(Q, G, rc)
-    kern = kc.kernels()
+    kern = _kernels.cdiff()
     o, uh, r0, w, ang = cd._swirl_axes(Q, G, i, j)
     prm = np.empty((ref.size, 5))
-    kern["ring_candidates"](o, uh, r0, w, ang, cd._RING_WIDTHS_A, cd._RING_LIFTS_A, prm)
+    kern.ring_candidates(o, uh, r0, w, ang, cd._RING_WIDTHS_A, cd._RING_LIFTS_A, prm)
     for c, name in enumerate(("th0", "c_rho", "r02", "c_z", "c_q")):
         np.testing.assert_allclose(prm[:, c], rc[name].reshape(-1), rtol=1e-12)
     score = np.empty(ref.size)
-    kern["ring_scores"](Q, G, o, w, *prm.T.copy(), r0, score)
+    kern.ring_scores(Q, G, o, w, *prm.T.copy(), r0, score)
     np.testing.assert_allclose(score, ref.reshape(-1), rtol=1e-12)
     # the compiled and the numpy `_ring_swirl` pick the same swirl
     fast = cd._ring_swirl(Q, G, i, j)
@@ -156,11 +155,11 @@ def test_crossing_pair_and_swirl_application_equal_numpy(seed: int) -> None:
     rng = np.random.default_rng(seed)
     K = int(rng.integers(2, 14))
     Q, G = _swap_problem(seed, K) if K >= 2 else (None, None)
-    i, j, sev = kc.kernels()["crossing_pair"](Q, G)
+    i, j, sev = _kernels.cdiff().crossing_pair(Q, G)
     ref = cd._crossing_severity(Q, G)
     assert (i, j) == cd._crossing_pair_numpy(Q, G)
     assert sev == pytest.approx(ref[i, j], rel=1e-12)
-    py = kc.python_kernels()["crossing_pair"](Q, G)
+    py = _kernels.python(_kernels.cdiff()).crossing_pair(Q, G)
     assert py[:2] == (i, j) and py[2] == pytest.approx(sev, rel=1e-12)
     Sw = cd._uncrossing_swirls(Q, G)
     ref_Y = Q
@@ -207,7 +206,7 @@ def test_ranking_shortcuts_keep_the_first_places(seed: int, K: int) -> None:
             P,
             G,
             attempt_sampled,
-            kc.kernels(),
+            _kernels.cdiff(),
             mu=MU,
             tol_m=TOL,
             max_iterations=ITERS,
@@ -226,7 +225,7 @@ def test_lipschitz_bound_binary_split_stays_an_upper_bound() -> None:
         C = rng.uniform(0.0, 0.4, (K, 3))
         W = rng.normal(0.0, 0.03, (K, 3))
         sigma = float(rng.uniform(0.05, 0.15))
-        upper, seen, boxes = kc.kernels()["lipschitz_bound"](C, W, sigma, 0.1, 0.0, 200_000)
+        upper, seen, boxes = _kernels.cdiff().lipschitz_bound(C, W, sigma, 0.1, 0.0, 200_000)
         Xs = C.min(0) - 2 * sigma + rng.uniform(0, 1, (20000, 3)) * (np.ptp(C, 0) + 4 * sigma)
         E = Xs[:, None, :] - C[None]
         k = np.exp(-0.5 / sigma**2 * (E**2).sum(-1))

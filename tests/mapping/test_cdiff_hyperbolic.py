@@ -11,9 +11,8 @@ import numpy as np
 import pytest
 
 import mapping
-from mapping import _kernels_cdiff as kc
+from mapping import _kernels, quat
 from mapping import certified as cd
-from mapping import quat
 from server.bench.mapping_protocols_k import kswap
 from tests.mapping.conftest import swirl_map
 
@@ -68,7 +67,8 @@ def test_ramp_is_c1_and_falls_from_one_to_zero(edge: float) -> None:
     assert np.abs(np.diff(dh)).max() < 1e-3 / edge
     assert -dh.min() == pytest.approx(1.0 / (1.0 - edge))
     # the compiled kernel's profile (its Python source) is the same function
-    ramp = kc._ramp.py_func if hasattr(kc._ramp, "py_func") else kc._ramp
+    kernel = _kernels.cdiff()._ramp
+    ramp = getattr(kernel, "py_func", kernel)
     for ti in np.linspace(-0.2, 1.2, 141):
         h1, dh1 = cd.ramp_numpy(np.array([ti]), edge)
         assert ramp(float(ti), edge) == pytest.approx((h1[0], dh1[0]), rel=1e-15, abs=1e-15)

@@ -11,7 +11,6 @@ from hypothesis import strategies as st
 
 import mapping
 from mapping import _kernels, quat
-from mapping import _kernels_cdiff as kc
 from mapping.certified import Certificate, CertifiedMap, fit_cdiff, position_numpy
 from tests.mapping.conftest import swirl_map
 
@@ -123,7 +122,7 @@ def test_lipschitz_bound_is_an_upper_bound(seed: int, K: int, sigma: float) -> N
     rng = np.random.default_rng(seed)
     C = rng.uniform(0.0, 0.5, (K, 3))
     W = rng.normal(0.0, 0.05, (K, 3))
-    upper, seen, _ = kc.kernels()["lipschitz_bound"](C, W, sigma, 0.25, 0.0, 60_000)
+    upper, seen, _ = _kernels.cdiff().lipschitz_bound(C, W, sigma, 0.25, 0.0, 60_000)
     assert seen <= upper * (1 + 1e-9)
     X = np.concatenate(
         [
@@ -320,15 +319,15 @@ def test_fast_and_numpy_paths_agree() -> None:
     finally:
         _kernels.set_enabled(True)
     # the plain-Python kernels compute the same as the compiled ones
-    py, jit = kc.python_kernels(), kc.kernels()
+    py, jit = _kernels.python(_kernels.cdiff()), _kernels.cdiff()
     Yp, Jp = np.empty((5, 3)), np.empty((5, 3, 3))
-    py["eval_points"](X[:5], m.M, m.b, m.Sw, m.C, m.W, m.c2, True, Yp, Jp)
+    py.eval_points(X[:5], m.M, m.b, m.Sw, m.C, m.W, m.c2, True, Yp, Jp)
     np.testing.assert_allclose(Yp, Y_ref[:5], atol=1e-12)
     np.testing.assert_allclose(Jp, J_ref[:5], atol=1e-12)
     rng = np.random.default_rng(2)
     C, W = rng.uniform(0, 0.3, (3, 3)), rng.normal(0, 0.05, (3, 3))
-    a = py["lipschitz_bound"](C, W, 0.1, 0.5, 0.0, 5000)
-    b = jit["lipschitz_bound"](C, W, 0.1, 0.5, 0.0, 5000)
+    a = py.lipschitz_bound(C, W, 0.1, 0.5, 0.0, 5000)
+    b = jit.lipschitz_bound(C, W, 0.1, 0.5, 0.0, 5000)
     np.testing.assert_allclose(a[:2], b[:2], rtol=1e-12)
     assert position_numpy is not None
 

@@ -112,7 +112,7 @@ def test_objective_gradient_and_kernel():
     np.testing.assert_allclose(g, fd, atol=1e-7)
     from mapping import _kernels
 
-    fk, gk = _kernels.ta_objective(A, W, G, tadiff._EPS2)
+    fk, gk = _kernels.steps().ta_objective(A, W, G, tadiff._EPS2)
     assert fk == pytest.approx(f, abs=1e-14)
     np.testing.assert_allclose(gk, g, atol=1e-13)
 
@@ -126,7 +126,7 @@ def test_bounded_optimiser_kernel_matches_python():
     W, G = rng.normal(size=(4, 3)) * 0.2, rng.normal(size=(4, 3)) * 0.2
     A0 = np.array([1.0, 1, 1, 0, 0, 0, 0, 0, 0])
     for it in (1, 3, 8):
-        xk, _, nk = _kernels.ta_minimize(
+        xk, _, nk = _kernels.steps().ta_minimize(
             A0, tadiff._LO, tadiff._HI, W, G, tadiff._EPS2, it, 1e-10, 1e-10
         )
         xp, _, n_p = tadiff.minimize_box(A0, W, G, maxiter=it)

@@ -9,15 +9,16 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from mapping._kernels import njit
 
 
-@njit(cache=True, inline="always")
+@njit(inline="always")
 def _sigmoid(z):
     return 0.5 * (1.0 + math.tanh(0.5 * z))
 
 
-@njit(cache=True)
+@njit
 def _prefix_point(p, pre, out):
     """Twisted affine prefix of one point into out (3,)."""
     x = p[0] - pre[1]
@@ -53,7 +54,7 @@ def _prefix_point(p, pre, out):
         out[i] = pre[7 + 3 * i] * wx + pre[8 + 3 * i] * wy + pre[9 + 3 * i] * wz + pre[4 + i]
 
 
-@njit(cache=True)
+@njit
 def _prefix_jac(p, pre, J):
     """Jacobian (3, 3) of the prefix at one point into J."""
     x = p[0] - pre[1]
@@ -118,7 +119,7 @@ def _prefix_jac(p, pre, J):
             J[i, j] = pre[7 + 3 * i] * T[0, j] + pre[8 + 3 * i] * T[1, j] + pre[9 + 3 * i] * T[2, j]
 
 
-@njit(cache=True)
+@njit
 def _step_point(x, j, kind, centre, rho, vec, origin, axis, angle):
     """Position step j applied in place to x (3,)."""
     d0 = x[0] - centre[j, 0]
@@ -146,7 +147,7 @@ def _step_point(x, j, kind, centre, rho, vec, origin, axis, angle):
         x[2] = origin[j, 2] + u2 * c + (w0 * u1 - w1 * u0) * s + w2 * wu * (1.0 - c)
 
 
-@njit(cache=True)
+@njit
 def _ostep(x, q, j, o_centre, o_rho, o_axis, o_angle):
     """Orientation step j applied in place to q (4,) at position x."""
     d0 = x[0] - o_centre[j, 0]
@@ -170,7 +171,7 @@ def _ostep(x, q, j, o_centre, o_rho, o_axis, o_angle):
     q[3] = aw * bz + ax * by - ay * bx + az * bw
 
 
-@njit(cache=True)
+@njit
 def _position_into(p, x, kind, centre, rho, vec, origin, axis, angle, pre):
     if pre.shape[0] > 0:
         _prefix_point(p, pre, x)
@@ -182,7 +183,7 @@ def _position_into(p, x, kind, centre, rho, vec, origin, axis, angle, pre):
         _step_point(x, j, kind, centre, rho, vec, origin, axis, angle)
 
 
-@njit(cache=True)
+@njit
 def _start_batch(P, pre):
     """Positions entering the first step: the prefix of every point (or a copy)."""
     n = P.shape[0]
@@ -202,7 +203,7 @@ def _start_batch(P, pre):
     return out
 
 
-@njit(cache=True)
+@njit
 def _steps_batch(X, j0, j1, kind, centre, rho, vec, origin, axis, angle):
     """Position steps j0..j1-1 applied in place to all points X (N, 3), step by step (the
     loop over points innermost, with the step's parameters hoisted: ~10x faster than a loop
@@ -249,7 +250,7 @@ def _steps_batch(X, j0, j1, kind, centre, rho, vec, origin, axis, angle):
                 X[i, 2] = o2 + u2 * c + (w0 * u1 - w1 * u0) * sn + w2 * wu * (1.0 - c)
 
 
-@njit(cache=True)
+@njit
 def position_batch(
     P, kind, centre, rho, vec, origin, axis, angle, o_centre, o_rho, o_axis, o_angle, pre
 ):
@@ -258,7 +259,7 @@ def position_batch(
     return X
 
 
-@njit(cache=True)
+@njit
 def position_one(
     p, kind, centre, rho, vec, origin, axis, angle, o_centre, o_rho, o_axis, o_angle, pre
 ):
@@ -267,7 +268,7 @@ def position_one(
     return x
 
 
-@njit(cache=True)
+@njit
 def jacobian_batch(
     P, kind, centre, rho, vec, origin, axis, angle, o_centre, o_rho, o_axis, o_angle, pre
 ):
@@ -379,7 +380,7 @@ def jacobian_batch(
     return J
 
 
-@njit(cache=True)
+@njit
 def _pose_into(
     p, q, x, qo, kind, centre, rho, vec, origin, axis, angle, o_centre, o_rho, o_axis, o_angle, pre
 ):
@@ -400,7 +401,7 @@ def _pose_into(
             _step_point(x, j, kind, centre, rho, vec, origin, axis, angle)
 
 
-@njit(cache=True)
+@njit
 def orientation_batch(
     P, Q, kind, centre, rho, vec, origin, axis, angle, o_centre, o_rho, o_axis, o_angle, pre
 ):
@@ -441,7 +442,7 @@ def orientation_batch(
     return out
 
 
-@njit(cache=True)
+@njit
 def pose_one(
     p, q, kind, centre, rho, vec, origin, axis, angle, o_centre, o_rho, o_axis, o_angle, pre
 ):
@@ -474,14 +475,14 @@ def pose_one(
 # -- TA-DIFF objective -------------------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit
 def _mat3(A, B, out):
     for i in range(3):
         for j in range(3):
             out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
 
 
-@njit(cache=True)
+@njit
 def ta_objective_into(A, W, G, eps2, g, work):
     """F_TA into the return value and its gradient into g (9,); work is (13, 3, 3) scratch.
     Mirrors mapping.tadiff._objective (the numpy reference)."""
@@ -600,7 +601,7 @@ def ta_objective_into(A, W, G, eps2, g, work):
     return f / K
 
 
-@njit(cache=True)
+@njit
 def ta_objective(A, W, G, eps2):
     """F_TA and its gradient (allocating wrapper of ta_objective_into)."""
     g = np.empty(9)
@@ -609,7 +610,7 @@ def ta_objective(A, W, G, eps2):
     return f, g
 
 
-@njit(cache=True)
+@njit
 def ta_minimize(A0, lo, hi, W, G, eps2, maxiter, gtol, ftol):
     """Minimise F_TA over the box [lo, hi] (Table I's ranges) by BFGS on the bound-free
     parameters z with A = c + r sin(z) (c, r the box centre and half-width): a bounded
