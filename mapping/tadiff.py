@@ -113,7 +113,7 @@ def minimize_box(
     """Minimise F_TA within Table I's box: BFGS on z with A = c + r sin(z) (c, r the box centre
     and half-width), so every iterate respects the ranges; A0 is moved 2 % inside the box (at a
     bound dA/dz = 0 would hold a parameter there). The numpy twin of
-    `mapping._kernels_impl.ta_minimize` (same steps, same result)."""
+    `mapping._kernels_steps.ta_minimize` (same steps, same result)."""
     n = A0.shape[0]
     c = 0.5 * (_LO + _HI)
     r = 0.5 * (_HI - _LO)

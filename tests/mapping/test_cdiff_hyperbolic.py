@@ -12,7 +12,9 @@ import pytest
 
 import mapping
 from mapping import _kernels, quat
-from mapping import certified as cd
+from mapping.cdiff import reference as cref
+from mapping.cdiff import search as csearch
+from mapping.cdiff import swirls as csw
 from server.bench.mapping_protocols_k import kswap
 from tests.mapping.conftest import swirl_map
 
@@ -20,7 +22,7 @@ from tests.mapping.conftest import swirl_map
 def _hyperbolic_params(rng: np.random.Generator, d0: float) -> np.ndarray:
     w = rng.normal(size=3)
     w /= np.linalg.norm(w)
-    sw = np.zeros(cd.SWIRL_COLUMNS)
+    sw = np.zeros(csw.SWIRL_COLUMNS)
     sw[:3] = rng.uniform(0.2, 0.4, 3)
     sw[3:6] = w
     sw[6] = rng.choice([-1.0, 1.0]) * rng.uniform(0.3, math.pi)
@@ -57,12 +59,12 @@ def _points_at(sw: np.ndarray, delta: np.ndarray, rng: np.random.Generator) -> n
 @pytest.mark.parametrize("edge", [0.02, 0.05, 0.3, 0.5])
 def test_ramp_is_c1_and_falls_from_one_to_zero(edge: float) -> None:
     t = np.linspace(-0.5, 1.5, 20001)
-    h, dh = cd.ramp_numpy(t, edge)
+    h, dh = cref.ramp_numpy(t, edge)
     assert (h[t <= 0] == 1).all() and (h[t >= 1] == 0).all()
     assert (np.diff(h) <= 0).all()
     # h' is the derivative of h, and continuous (C^1), at most 1 / (1 - edge) steep
     mid = 0.5 * (t[1:] + t[:-1])
-    _, dh_mid = cd.ramp_numpy(mid, edge)
+    _, dh_mid = cref.ramp_numpy(mid, edge)
     np.testing.assert_allclose(np.diff(h) / np.diff(t), dh_mid, atol=1e-6)
     assert np.abs(np.diff(dh)).max() < 1e-3 / edge
     assert -dh.min() == pytest.approx(1.0 / (1.0 - edge))
@@ -70,7 +72,7 @@ def test_ramp_is_c1_and_falls_from_one_to_zero(edge: float) -> None:
     kernel = _kernels.cdiff()._ramp
     ramp = getattr(kernel, "py_func", kernel)
     for ti in np.linspace(-0.2, 1.2, 141):
-        h1, dh1 = cd.ramp_numpy(np.array([ti]), edge)
+        h1, dh1 = cref.ramp_numpy(np.array([ti]), edge)
         assert ramp(float(ti), edge) == pytest.approx((h1[0], dh1[0]), rel=1e-15, abs=1e-15)
 
 
@@ -85,11 +87,11 @@ def test_hyperbolic_swirl_is_volume_preserving_with_an_exact_bound(seed: int, d0
     X = _points_at(sw, delta, rng)
     near_axis = sw[:3] + rng.normal(0, 1e-3, (20, 1)) * sw[3:6] + 1e-9 * rng.normal(size=(20, 3))
     X = np.concatenate([X, near_axis])
-    Y, J = cd.swirl_numpy(X, np.broadcast_to(np.eye(3), (X.shape[0], 3, 3)).copy(), sw)
+    Y, J = cref.swirl_numpy(X, np.broadcast_to(np.eye(3), (X.shape[0], 3, 3)).copy(), sw)
     assert np.isfinite(J).all()
     np.testing.assert_allclose(np.linalg.det(J), 1.0, atol=1e-9)
     norms = np.linalg.norm(J, 2, axis=(1, 2))
-    bound = cd.swirl_gradient_bound(sw)
+    bound = csw.swirl_gradient_bound(sw)
     assert norms.max() <= bound
     assert norms.max() >= 0.999 * bound  # the bound is attained on the ramp: exact, not loose
     # rigid inside the core, untouched beyond the ramp
@@ -105,7 +107,7 @@ def test_hyperbolic_swirl_is_volume_preserving_with_an_exact_bound(seed: int, d0
     for a in range(3):
         e = np.zeros(3)
         e[a] = h
-        fd = (cd.swirl_numpy(X + e, None, sw)[0] - cd.swirl_numpy(X - e, None, sw)[0]) / (2 * h)
+        fd = (cref.swirl_numpy(X + e, None, sw)[0] - cref.swirl_numpy(X - e, None, sw)[0]) / (2 * h)
         np.testing.assert_allclose(J[:, :, a], fd, atol=1e-4 * max(1.0, np.abs(J).max()))
     # the compiled kernel agrees with the numpy reference; the inverse turns back
     m = swirl_map(sw, X, Y)
@@ -121,15 +123,15 @@ def test_hyperbolic_swirl_undoes_a_swap_and_leaves_the_rest(seed: int) -> None:
     G = Q.copy()
     i, j = rng.choice(8, size=2, replace=False)
     G[[i, j]] = G[[j, i]]
-    out = cd._hyperbolic_swirl(Q, G, int(i), int(j))
+    out = csw._hyperbolic_swirl(Q, G, int(i), int(j))
     assert out is not None
     sw, score = out
-    Y = cd.swirl_numpy(Q, None, sw)[0]
+    Y = cref.swirl_numpy(Q, None, sw)[0]
     np.testing.assert_allclose(Y, G, rtol=0, atol=1e-12)  # the pair swapped, the rest unmoved
     others = [k for k in range(8) if k not in (i, j)]
     np.testing.assert_allclose(Y[others], Q[others], rtol=0, atol=1e-15)
     # nothing remains for the steps, so the predicted gradient is the swirl's own bound
-    assert score == pytest.approx(cd.swirl_gradient_bound(sw), rel=1e-9)
+    assert score == pytest.approx(csw.swirl_gradient_bound(sw), rel=1e-9)
     assert sw[12] > sw[11] == pytest.approx(0.0, abs=1e-12)
 
 
@@ -140,7 +142,7 @@ def test_swap_rigid_finds_the_pair_and_the_motion() -> None:
     t = np.array([0.03, -0.02, 0.05])
     dst = src @ R.T + t
     dst[[2, 6]] = dst[[6, 2]]
-    out = cd._swap_rigid(src, dst)
+    out = csearch._swap_rigid(src, dst)
     assert out is not None
     M, b, i, j = out
     assert {i, j} == {2, 6}
@@ -149,8 +151,8 @@ def test_swap_rigid_finds_the_pair_and_the_motion() -> None:
     # nothing swapped (a rigid motion plus 2-5 cm per keypoint): no swap hypothesis
     d = rng.normal(size=(9, 3))
     d *= rng.uniform(0.02, 0.05, (9, 1)) / np.linalg.norm(d, axis=1, keepdims=True)
-    assert cd._swap_rigid(src, src @ R.T + t + d) is None
-    assert cd._swap_rigid(src[:4], dst[:4]) is None  # K < 5
+    assert csearch._swap_rigid(src, src @ R.T + t + d) is None
+    assert csearch._swap_rigid(src[:4], dst[:4]) is None  # K < 5
 
 
 def test_a_swap_is_fitted_with_a_hyperbolic_swirl_less_steeply_than_with_a_ring(
@@ -159,7 +161,7 @@ def test_a_swap_is_fitted_with_a_hyperbolic_swirl_less_steeply_than_with_a_ring(
     ratios = {}
     hyperbolic_fits = 0
     for family in ("hyperbolic", "ring"):
-        monkeypatch.setattr(cd, "_FAMILY", family)
+        monkeypatch.setattr(csw, "_FAMILY", family)
         rs = []
         for env in kswap(0, n=6, ks=(8,)):
             m = mapping.fit("cdiff", env.src, env.dst)
@@ -185,7 +187,7 @@ def test_malformed_hyperbolic_swirls_are_refused() -> None:
         bad = sw.copy()
         bad[col] = value
         with pytest.raises(ValueError, match="hyperbolic swirls"):
-            cd.as_swirls(bad[None])
+            csw.as_swirls(bad[None])
     env = kswap(0, n=1, ks=(6,))[0]
     d = mapping.fit("cdiff", env.src, env.dst).to_dict()
     hyp = [k for k, row in enumerate(d["params"]["swirls"]) if row[12] > 0]
@@ -201,19 +203,19 @@ def test_a_hyperbolic_swirl_stays_near_the_keypoints() -> None:
     Q = np.array([[0.30, 0.30, 0.30], [0.40, 0.30, 0.30], [0.35, 0.30, 0.60], [0.35, 0.30, 0.00]])
     G = Q.copy()
     G[[0, 1]] = G[[1, 0]]
-    out = cd._hyperbolic_swirl(Q, G, 0, 1)
+    out = csw._hyperbolic_swirl(Q, G, 0, 1)
     assert out is not None
     sw = out[0]
     ext = float(np.linalg.norm(Q.max(0) - Q.min(0)))
     rc = math.sqrt(sw[8])
-    assert rc * math.exp(sw[12]) <= cd._HYP_REACH * ext * (1 + 1e-12)
-    np.testing.assert_allclose(cd.swirl_numpy(Q, None, sw)[0], G, rtol=0, atol=1e-12)
+    assert rc * math.exp(sw[12]) <= csw._HYP_REACH * ext * (1 + 1e-12)
+    np.testing.assert_allclose(cref.swirl_numpy(Q, None, sw)[0], G, rtol=0, atol=1e-12)
     # beyond the reach nothing moves
     rng = np.random.default_rng(0)
     X = _points_at(sw, rng.uniform(sw[12], sw[12] + 3.0, 500), rng)
-    np.testing.assert_allclose(cd.swirl_numpy(X, None, sw)[0], X, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(cref.swirl_numpy(X, None, sw)[0], X, rtol=0, atol=1e-15)
     # the disc lies within |y - o| <= r_c e^delta1 (<= 1.5 x the extent): outside, nothing moves
     d = rng.normal(size=(500, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     far = sw[:3] + d * rc * math.exp(sw[12]) * rng.uniform(1.0 + 1e-9, 3.0, (500, 1))
-    np.testing.assert_allclose(cd.swirl_numpy(far, None, sw)[0], far, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(cref.swirl_numpy(far, None, sw)[0], far, rtol=0, atol=1e-14)

@@ -457,7 +457,8 @@ def test_ring_swirl_is_volume_preserving_and_within_its_bound(seed: int) -> None
 
 
 def test_ring_swirl_turns_the_pair_onto_its_goals() -> None:
-    from mapping.certified import _ring_swirl, swirl_numpy
+    from mapping.cdiff.reference import swirl_numpy
+    from mapping.cdiff.swirls import _ring_swirl
 
     rng = np.random.default_rng(11)
     Q = rng.uniform(0.1, 0.6, (7, 3))
@@ -472,7 +473,7 @@ def test_ring_swirl_turns_the_pair_onto_its_goals() -> None:
 
 @pytest.mark.parametrize("columns", [10, 11])
 def test_old_swirl_rows_load_with_their_profile(columns: int) -> None:
-    from mapping.certified import _best_swirl, as_swirls, swirl_gradient_bound
+    from mapping.cdiff.swirls import _best_swirl, as_swirls, swirl_gradient_bound
 
     rng = np.random.default_rng(5)
     src = np.array(
@@ -514,7 +515,7 @@ def test_a_certificate_that_does_not_match_its_swirls_is_refused() -> None:
 
 
 def test_trimmed_rigid_ignores_a_swapped_pair() -> None:
-    from mapping.certified import _trimmed_rigid
+    from mapping.cdiff.search import _trimmed_rigid
 
     rng = np.random.default_rng(2)
     src = rng.uniform(0.1, 0.6, (8, 3))
