@@ -36,7 +36,7 @@ from scipy.optimize import minimize
 from mapping import _kernels, quat
 from mapping._lbfgsb import lbfgsb_scalar, one_blas_thread
 from mapping._report import measured_report
-from mapping.steps import TRANSLATION, StepMap, Steps, apply_step
+from mapping.steps import TRANSLATION, StepMap, Steps
 
 #: their fixed step scale (bounds (0.9, 0.9) on beta)
 GAO_BETA = 0.9
@@ -66,8 +66,10 @@ def rho_scipy(P: np.ndarray, G: np.ndarray, c: np.ndarray, v0: np.ndarray, hi: f
 
 def positions_numpy(P0: np.ndarray, G: np.ndarray, max_iterations: int, mu: float, beta: float):
     """Their position loop through scipy `minimize` and numpy, as their code runs it:
-    (centres (J, 3), rhos (J,), vecs (J, 3), final positions)."""
+    (centres (J, 3), rhos (J,), vecs (J, 3), positions (J + 1, K, 3) before each step and
+    after the last)."""
     P = P0.copy()
+    Ps = [P]
     cst = np.sqrt(np.exp(1.0) / 2)
     centres, rhos, vecs = [], [], []
     for _ in range(max_iterations):
@@ -81,10 +83,11 @@ def positions_numpy(P0: np.ndarray, G: np.ndarray, max_iterations: int, mu: floa
         rho, b = rho_scipy(P, G, c, v0, hi, beta)
         v = b * v0
         P = P + np.exp(-(rho**2) * np.sum((P - c) ** 2, axis=1).reshape(-1, 1)) * v.reshape(1, -1)
+        Ps.append(P)
         centres.append(c)
         rhos.append(rho)
         vecs.append(v)
-    return _stacked(centres, rhos, vecs, P)
+    return _stacked(centres, rhos, vecs, Ps)
 
 
 def positions_compiled(P0: np.ndarray, G: np.ndarray, max_iterations: int, mu: float, beta: float):
@@ -92,13 +95,13 @@ def positions_compiled(P0: np.ndarray, G: np.ndarray, max_iterations: int, mu: f
     L-BFGS-B routine driven directly (`lbfgsb_scalar`): ~0.1 ms a step instead of ~2 ms."""
     k = _kernels.gao()
     P = np.array(P0, dtype=float, order="C")
-    centres, rhos, vecs = [], [], []
+    centres, rhos, vecs, Ps = [], [], [], [P.copy()]
     with one_blas_thread():
-        _compiled_loop(k, P, G, max_iterations, mu, beta, centres, rhos, vecs)
-    return _stacked(centres, rhos, vecs, P)
+        _compiled_loop(k, P, G, max_iterations, mu, beta, centres, rhos, vecs, Ps)
+    return _stacked(centres, rhos, vecs, Ps)
 
 
-def _compiled_loop(k, P, G, max_iterations, mu, beta, centres, rhos, vecs) -> None:
+def _compiled_loop(k, P, G, max_iterations, mu, beta, centres, rhos, vecs, Ps) -> None:
     cst = math.sqrt(math.exp(1.0) / 2)
     for _ in range(max_iterations):
         c, v0, nv = k.worst_keypoint(P, G)
@@ -112,18 +115,19 @@ def _compiled_loop(k, P, G, max_iterations, mu, beta, centres, rhos, vecs) -> No
 
         rho = lbfgsb_scalar(fg, hi / 10, 0.0, hi)
         k.apply_step(P, c, vb, rho)
+        Ps.append(P.copy())
         centres.append(c)
         rhos.append(rho)
         vecs.append(vb)
 
 
-def _stacked(centres, rhos, vecs, P):
+def _stacked(centres, rhos, vecs, Ps):
     z3 = np.zeros((0, 3))
     return (
         np.array(centres) if centres else z3,
         np.array(rhos, dtype=float),
         np.array(vecs) if vecs else z3,
-        P,
+        np.array(Ps),
     )
 
 
@@ -200,16 +204,13 @@ def fit_gao(
     P0 = np.ascontiguousarray(src, dtype=float)
     G = np.ascontiguousarray(dst, dtype=float)
     positions = positions_compiled if _kernels.enabled() else positions_numpy
-    centres, rhos, vecs, _ = positions(P0, G, max_iterations, mu, beta)
+    centres, rhos, vecs, Ps = positions(P0, G, max_iterations, mu, beta)
     J = rhos.shape[0]
     z3 = np.zeros((0, 3))
     kind = np.full(J, TRANSLATION, dtype=np.int64)
     steps = Steps(kind, centres, rhos, vecs, np.zeros((J, 3)), z3, np.zeros(0), z3)
-    # the positions entering each step, and the mean error there (the paper's stopping rule,
-    # reported in details, not applied)
-    Ps = [P0]
-    for j in range(J):
-        Ps.append(apply_step(Ps[-1], steps, j))
+    # the mean error entering each step and at the end (the paper's stopping rule, reported
+    # in details, not applied)
     history = [float(np.linalg.norm(P - G, axis=1).mean()) for P in Ps]
     if src_wxyz is not None:
         oc, orho, orv = _orientation_steps(Ps, src_wxyz, dst_wxyz, beta, max_iterations)
