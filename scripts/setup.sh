@@ -14,7 +14,7 @@ done
 
 # Offscreen MuJoCo rendering (EGL/OSMesa); chromium for the browser tests.
 debs=(libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libglx-mesa0)
-[ "$want_dev" = 1 ] && debs+=(chromium)
+[ "$want_dev" = 1 ] && debs+=(chromium strace)  # strace: the store's fsync test
 missing=()
 for d in "${debs[@]}"; do dpkg -s "$d" >/dev/null 2>&1 || missing+=("$d"); done
 if [ "${#missing[@]}" -gt 0 ]; then

@@ -42,6 +42,21 @@ async def test_every_api_route_needs_the_token(tmp_path):
                 assert r.headers["www-authenticate"] == "Bearer"
 
 
+async def test_the_right_token_under_another_scheme_is_refused(tmp_path):
+    """Only `Bearer <token>` (scheme case-insensitive, RFC 9110) opens the API: the right
+    token sent bare, as Basic, Token or glued to the scheme is a 401."""
+    from tests.server.conftest import TOKEN
+
+    async with api(make_settings(tmp_path), headers={}) as c:
+        for value in (f"Bearer {TOKEN}", f"bearer {TOKEN}", f"BEARER  {TOKEN}"):
+            r = await c.get("/api/v1/workspaces", headers={"Authorization": value})
+            assert r.status_code == 200, value
+        for value in (TOKEN, f"Basic {TOKEN}", f"Token {TOKEN}", f"Bearer{TOKEN}", f"X {TOKEN}"):
+            r = await c.get("/api/v1/workspaces", headers={"Authorization": value})
+            assert r.status_code == 401, value
+            assert r.json()["error"]["code"] == "unauthorized"
+
+
 async def test_health_needs_no_token(tmp_path):
     async with api(make_settings(tmp_path), headers={}) as c:
         assert (await c.get("/healthz")).json() == {"status": "ok"}

@@ -124,15 +124,83 @@ async def test_admission_refuses_steep_maps_unless_forced(tmp_path):
         assert r.status_code == 200
 
 
-async def test_folding_maps_are_never_admitted(cell):
-    map_id = await rdiff_map(cell)
+def _stored_quality(client, map_id: int, **changes) -> dict:
+    """Replace fields of map `map_id`'s stored quality; returns the new quality."""
+    store = client.app.state.services.store
+    with store.transaction() as conn:
+        row = conn.execute("SELECT quality FROM maps WHERE id=?", (map_id,)).fetchone()
+        q = {**json.loads(row[0]), **changes}
+        conn.execute("UPDATE maps SET quality=? WHERE id=?", (json.dumps(q), map_id))
+    return q
+
+
+async def _refused_as_folding(client, map_id: int) -> None:
+    for force in (False, True):  # force lifts the gradient limit, never the fold rule
+        body = {"map_id": map_id, "force": force}
+        r = await client.put(f"{T}/followers/right_arm/map", json=body)
+        assert r.status_code == 409, r.text
+        assert r.json()["error"]["code"] == "map_not_admissible"
+        assert "folds" in r.json()["error"]["message"]
+    s = (await client.get(f"{T}/state")).json()
+    assert s["robots"]["right_arm"]["map_id"] is None
+
+
+async def test_a_fitted_mirror_map_is_refused_by_its_negative_determinant(client):
+    """A mirror-image layout: the affine fit is exact, with det J = -1 everywhere. That is no
+    fold in `quality` (one strict sign), but it reverses handedness: the REST rule's
+    `min_det <= 0` clause alone refuses it."""
+    mirrored = {k: [x, 0.64 - y, z] for k, (x, y, z) in LEFT.items()}
+    await client.post("/api/v1/workspaces", json=workspace("left", "left_arm", LEFT))
+    await client.post("/api/v1/workspaces", json=workspace("right", "right_arm", mirrored))
+    r = await client.post(MAPS, json={"primary": "left", "follower": "right", "method": "affine"})
+    assert r.status_code == 201, r.text
+    q = r.json()["quality"]
+    assert q["folds"] is False and q["orientation_reversing"] is True
+    assert q["min_det"] == pytest.approx(-1.0) and q["max_gradient"] == pytest.approx(1.0)
+    await _refused_as_folding(client, r.json()["id"])
+
+
+async def test_a_map_with_non_finite_values_is_refused(cell):
+    """A stored map whose parameters went non-finite, with the quality `mapping.quality`
+    gives it (every Jacobian NaN: folds, and no max gradient); then each of those two
+    clauses on its own."""
+    import math
+
+    import mapping
+
+    r = await cell.post(MAPS, json={"primary": "left", "follower": "right", "method": "affine"})
+    map_id = r.json()["id"]
     store = cell.app.state.services.store
     with store.transaction() as conn:
-        q = json.loads(conn.execute("SELECT quality FROM maps WHERE id=?", (map_id,)).fetchone()[0])
-        q.update(folds=True, min_det=-0.2)
-        conn.execute("UPDATE maps SET quality=? WHERE id=?", (json.dumps(q), map_id))
-    r = await cell.put(f"{T}/followers/right_arm/map", json={"map_id": map_id, "force": True})
-    assert r.status_code == 409 and "folds" in r.json()["error"]["message"]
+        row = conn.execute("SELECT params FROM maps WHERE id=?", (map_id,)).fetchone()
+        params = json.loads(row[0])
+        params["params"]["A"][0][0] = math.nan
+        conn.execute("UPDATE maps SET params=? WHERE id=?", (json.dumps(params), map_id))
+    box = cell.app.state.services.maps.config
+    quality = mapping.quality(
+        mapping.from_dict(params), box.box_lo_m, box.box_hi_m, spacing=box.quality_spacing_m
+    ).to_dict()
+    assert quality["non_finite"] == quality["n_points"] > 0 and quality["folds"]
+    finite = {
+        k: (v if not isinstance(v, float) or math.isfinite(v) else None)
+        for k, v in quality.items()
+        if not isinstance(v, (list, tuple))
+    }
+    _stored_quality(cell, map_id, **finite)
+    await _refused_as_folding(cell, map_id)
+    # Each clause alone: no max gradient (a map that could not be measured) ...
+    q = _stored_quality(cell, map_id, folds=False)
+    assert q["max_gradient"] is None and q["min_det"] is None
+    await _refused_as_folding(cell, map_id)
+
+
+async def test_the_folds_flag_alone_refuses_a_map(cell):
+    """... and the `folds` flag with an otherwise healthy quality (positive determinants, a
+    small gradient): e.g. a map that is non-finite at some grid points only."""
+    map_id = await rdiff_map(cell)
+    q = _stored_quality(cell, map_id, folds=True, non_finite=1)
+    assert q["min_det"] > 0 and q["max_gradient"] < 50
+    await _refused_as_folding(cell, map_id)
 
 
 async def test_assignment_persists_across_restart(tmp_path):

@@ -74,3 +74,79 @@ def test_closed_store_refuses_work(tmp_path):
     assert not store.ping()
     with pytest.raises(ServerError, match="not open"), store.transaction():
         pass
+
+
+def _pragmas(conn: sqlite3.Connection) -> dict[str, object]:
+    return {
+        name: conn.execute(f"PRAGMA {name}").fetchone()[0]
+        for name in ("journal_mode", "synchronous", "foreign_keys", "busy_timeout")
+    }
+
+
+# What every connection of the store runs with: WAL, synchronous FULL (2: each commit is on
+# disk before it returns), foreign keys enforced, and a busy timeout instead of "locked".
+DURABLE = {"journal_mode": "wal", "synchronous": 2, "foreign_keys": 1, "busy_timeout": 10_000}
+
+
+def test_every_connection_runs_with_the_durable_pragmas(tmp_path):
+    store = Store(tmp_path / "db.sqlite3").open()
+    try:
+        with store.read() as conn:
+            assert _pragmas(conn) == DURABLE
+        # Another thread gets its own connection: set up the same way.
+        seen: list[dict[str, object]] = []
+
+        def other() -> None:
+            with store.transaction() as conn:
+                seen.append(_pragmas(conn))
+
+        import threading
+
+        t = threading.Thread(target=other)
+        t.start()
+        t.join(30)
+        assert seen == [DURABLE]
+    finally:
+        store.close()
+
+
+_COMMITS = """
+import sys
+from pathlib import Path
+from server.store import Store
+store = Store(Path(sys.argv[1])).open()
+for i in range(int(sys.argv[2])):
+    with store.transaction() as conn:
+        conn.execute("INSERT INTO meta (key, value) VALUES (?, 'v')", (f"k{i}",))
+store.close()
+"""
+
+
+def _syncs(tmp_path, name: str, commits: int) -> int:
+    """fsync + fdatasync calls of a process that opens a fresh store and commits `commits`
+    transactions, counted by strace."""
+    import shutil
+    import subprocess
+    import sys
+
+    from tests.server.conftest import REPO
+
+    out = tmp_path / f"{name}.strace"
+    cmd = ["strace", "-f", "-qq", "-e", "trace=fsync,fdatasync", "-o", str(out)]
+    cmd += [sys.executable, "-c", _COMMITS, str(tmp_path / f"{name}.sqlite3"), str(commits)]
+    assert shutil.which("strace")
+    subprocess.run(cmd, cwd=REPO, check=True, timeout=120)
+    lines = out.read_text().splitlines()
+    return sum(1 for ln in lines if "fsync(" in ln or "fdatasync(" in ln)
+
+
+def test_every_commit_is_synced_to_disk(tmp_path):
+    """The pragma is what sqlite is told; this counts what it does: at least one sync per
+    commit (a killed process keeps the page cache, so only this shows a power cut's loss)."""
+    import shutil
+
+    if shutil.which("strace") is None:
+        pytest.skip("strace is not installed (Debian: apt-get install strace)")
+    base = _syncs(tmp_path, "open", 0)
+    n = 20
+    assert _syncs(tmp_path, "commits", n) - base >= n
