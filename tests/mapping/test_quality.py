@@ -52,4 +52,13 @@ def test_quality_fields_are_floats():
     d = q.to_dict()
     for key in ("max_gradient", "min_det", "lipschitz_lower_bound", "gradient_ratio"):
         assert isinstance(d[key], float)
-    assert q.gradient_ratio >= 1.0 - 1e-9 or q.max_gradient < q.lipschitz_lower_bound
+    # The ratio is what it says, against a lower bound computed here from the keypoints.
+    i, j = np.triu_indices(4, 1)
+    lb = max(np.linalg.norm(dst[i] - dst[j], axis=1) / np.linalg.norm(src[i] - src[j], axis=1))
+    assert q.lipschitz_lower_bound == pytest.approx(lb, rel=1e-12)
+    assert q.gradient_ratio == pytest.approx(q.max_gradient / lb, rel=1e-12)
+    # An affine map's Jacobian is constant, so its max gradient over any grid is the true
+    # one, which no map through the same keypoints can beat: the ratio is >= 1.
+    qa = mapping.quality(mapping.fit("affine", src, dst), 0.1, 0.6, spacing=0.1)
+    assert qa.lipschitz_lower_bound == pytest.approx(lb, rel=1e-12)
+    assert qa.gradient_ratio >= 1.0 - 1e-9

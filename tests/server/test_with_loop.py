@@ -1,6 +1,7 @@
 """The app with the real control loop and MuJoCo twin: the teleop surface drives the loop."""
 
 import asyncio
+import time
 
 import numpy as np
 import pytest
@@ -11,9 +12,21 @@ pytestmark = pytest.mark.anyio
 T = "/api/v1/teleop"
 
 
+async def _until(c, pred, timeout_s: float = 30.0) -> dict:
+    """The first teleop state that satisfies `pred` (the loop applies commands on its next
+    tick, which a loaded machine may delay past the service's short settle wait)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        s = (await c.get(f"{T}/state")).json()
+        if pred(s) or time.monotonic() > deadline:
+            return s
+        await asyncio.sleep(0.01)
+
+
 async def test_teleop_commands_reach_the_control_loop(tmp_path):
-    pytest.importorskip("mujoco")
-    async with api(make_settings(tmp_path, loop=True)) as c:
+    # A watchdog longer than any stall of this test: engaging has exactly one outcome.
+    settings = make_settings(tmp_path, loop=True, control={"watchdog_timeout_s": 60.0})
+    async with api(settings) as c:
         ready = (await c.get("/readyz")).json()
         assert ready["loop"] is True, c.app.state.services.runtime.problems
         s = (await c.get(f"{T}/state")).json()
@@ -33,13 +46,17 @@ async def test_teleop_commands_reach_the_control_loop(tmp_path):
 
         target = {"position": [0.6, 0.3, 1.1], "wxyz": [0.0, 1.0, 0.0, 0.0]}
         assert (await c.put(f"{T}/primary-target", json=target)).status_code == 200
-        s = (await c.post(f"{T}/engage")).json()
-        assert s["engaged"] is True or s["fault"] is not None
+        r = await c.post(f"{T}/engage")
+        assert r.status_code == 200, r.text
+        assert r.json()["fault"] is None
+        s = await _until(c, lambda s: s["engaged"])
+        assert s["engaged"] is True and s["fault"] is None and s["estop"] is False
         # The loop maps the primary target through the assigned map.
         for _ in range(20):
             await c.put(f"{T}/primary-target", json=target)
             await asyncio.sleep(0.05)
-        s = (await c.get(f"{T}/state")).json()
+        s = await _until(c, lambda s: s["robots"]["right_arm"]["target"] is not None)
+        assert s["engaged"] is True and s["fault"] is None
         mapped = (
             await c.post(f"/api/v1/maps/{map_id}/evaluate", json={"position": target["position"]})
         ).json()

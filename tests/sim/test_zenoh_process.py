@@ -1,5 +1,6 @@
 """The real-arm path as separate processes on loopback: `replica robot-sim` and a ZenohBackend
-(default run), and `replica serve --backend zenoh` driving it end to end (slow)."""
+(default run), and `replica serve --backend zenoh` driving it end to end (peer to peer in the
+default run, through a router in the slow one)."""
 
 from __future__ import annotations
 
@@ -22,6 +23,21 @@ from tests.sim.test_zenoh_backend import free_endpoint, wait_until
 
 REPO = Path(__file__).resolve().parents[2]
 ROBOTS = ("left_arm", "right_arm")
+# The backend's state timeout in these tests. The default (0.1 s) is for a controller with its
+# own cores: on this shared 2-core machine the test processes are descheduled for more than
+# 100 ms now and then (seen: "joint states stale (102 ms > 100 ms)" at load average 12), a
+# real fault of the link that says nothing about the code under test. Staleness detection at
+# the default timeout is tested in test_zenoh_backend.py and test_backstops.py.
+STATE_TIMEOUT_S = 1.0
+
+
+def stale_ms(fault: str) -> float:
+    """The age a "joint states stale (X ms > T ms)" fault reports [ms]."""
+    import re
+
+    m = re.search(r"joint states stale \((\d+) ms > (\d+) ms\)", fault)
+    assert m is not None, fault
+    return float(m.group(1))
 
 
 class Proc:
@@ -101,7 +117,7 @@ def test_backend_and_robot_sim_processes_kill_and_restart(procs):
     sim = robot_sim("--zenoh-listen", ep)
     procs.append(sim)
     sim.wait_ready()
-    backend = ZenohBackend(ROBOTS, ZenohConfig(connect=(ep,)))
+    backend = ZenohBackend(ROBOTS, ZenohConfig(connect=(ep,), state_timeout_s=STATE_TIMEOUT_S))
     try:
         assert backend.wait_for_states(10.0)
         q0 = backend.read_state("right_arm").positions.copy()
@@ -112,8 +128,9 @@ def test_backend_and_robot_sim_processes_kill_and_restart(procs):
         assert backend.read_state("right_arm").positions[5] > q0[5] + 0.1
 
         sim.kill()
-        t_fault = wait_until(lambda: backend.fault("right_arm") and backend.fault("left_arm"), 2)
-        assert t_fault < 0.2, t_fault
+        wait_until(lambda: backend.fault("right_arm") and backend.fault("left_arm"), 30.0)
+        # Judged on the backend's own clock: stale once older than the timeout, not before.
+        assert stale_ms(backend.fault("right_arm")) > STATE_TIMEOUT_S * 1e3
         sent = backend.health().robots[1].commands_sent
         backend.send_joint_velocities("right_arm", np.zeros(6))
         assert backend.health().robots[1].commands_sent == sent  # nothing goes out
@@ -140,17 +157,17 @@ def test_control_loop_follows_over_zenoh_and_stops_when_robot_sim_dies(procs, ce
     sim = robot_sim("--zenoh-listen", ep)
     procs.append(sim)
     sim.wait_ready()
-    backend = ZenohBackend(ROBOTS, ZenohConfig(connect=(ep,)))
+    backend = ZenohBackend(ROBOTS, ZenohConfig(connect=(ep,), state_timeout_s=STATE_TIMEOUT_S))
     assert backend.wait_for_states(10.0)
     offset = np.array([0.05, 0.04, -0.03])
-    loop = ControlLoop(cell, backend, LoopConfig(), ik_model=paper_ik_model)
+    # The test feeds targets from its own thread, which a loaded machine can stall past the
+    # default 0.2 s target watchdog (tested in test_loop.py on the loop's own clock).
+    loop = ControlLoop(cell, backend, LoopConfig(watchdog_timeout_s=5.0), ik_model=paper_ik_model)
     loop.set_follower_map("right_arm", AffineTestMap(np.eye(3), offset))
     down = np.array([0.0, 1.0, 0.0, 0.0])
 
     def follow(primary: np.ndarray, timeout_s: float = 30.0) -> None:
-        # On this shared 2-core machine robot-sim can stall past the 100 ms state timeout: a
-        # real, latched fault. Reset and re-engage (at most 3 times), as an operator would.
-        faults: list[str] = []
+        # Any fault while following fails the test: none is expected on loopback.
         loop.set_primary_target(primary, down)
         loop.engage()
         t0 = time.monotonic()
@@ -160,24 +177,7 @@ def test_control_loop_follows_over_zenoh_and_stops_when_robot_sim_dies(procs, ce
         while time.monotonic() - t0 < timeout_s:
             loop.set_primary_target(primary, down)
             snap = loop.snapshot()
-            # A backend fault disengages; it clears itself when states flow again, so a
-            # disengaged loop without a fault had one between two looks.
-            if snap.fault is not None or not snap.engaged:
-                faults.append(snap.fault or "disengaged by a fault that has cleared")
-                assert len(faults) <= 3, faults
-                assert backend.wait_for_states(5.0)
-                loop.reset()
-                # A fresh target first: the wait above fed none, and an engage on a stale
-                # target trips the watchdog at once.
-                loop.set_primary_target(primary, down)
-                loop.engage()
-                # Judge the next snapshot, not this one again (a slow tick on a busy machine
-                # would otherwise count one fault several times).
-                seq = snap.seq
-                while loop.snapshot().seq <= seq + 1 and time.monotonic() - t0 < timeout_s:
-                    loop.set_primary_target(primary, down)
-                    time.sleep(0.002)
-                continue
+            assert snap.fault is None and snap.engaged, (snap.fault, backend.health())
             right = snap.robots["right_arm"]
             if (
                 right.target_position is not None
@@ -201,26 +201,26 @@ def test_control_loop_follows_over_zenoh_and_stops_when_robot_sim_dies(procs, ce
         while loop.snapshot().fault is None:
             loop.set_primary_target(np.array([0.55, 0.22, 1.15]), down)
             time.sleep(0.002)
-            assert time.monotonic() - t0 < 2.0, "no fault after killing robot-sim"
-        assert time.monotonic() - t0 < 0.2
+            assert time.monotonic() - t0 < 30.0, "no fault after killing robot-sim"
         snap = loop.snapshot()
         assert "joint states stale" in snap.fault and "_arm" in snap.fault
+        assert stale_ms(snap.fault) > STATE_TIMEOUT_S * 1e3
         assert not snap.engaged
         # The loop faults on the first arm whose states go stale; the other arm's last state
         # may be a tick younger, and it gets the loop's zero commands until it goes stale too.
-        t_all = time.monotonic()
-        while any(h.fault is None for h in backend.health().robots):
-            time.sleep(0.002)
-            assert time.monotonic() - t_all < 0.2, backend.health()
+        wait_until(lambda: all(h.fault is not None for h in backend.health().robots), 30.0)
         sent = [h.commands_sent for h in backend.health().robots]
-        time.sleep(0.2)
+        # Ten loop ticks later (its own count), still nothing went out.
+        seq = loop.snapshot().seq
+        wait_until(lambda: loop.snapshot().seq > seq + 10, 30.0)
         assert [h.commands_sent for h in backend.health().robots] == sent  # commanding stopped
 
         sim2 = robot_sim("--zenoh-listen", ep)
         procs.append(sim2)
         sim2.wait_ready()
         assert backend.wait_for_states(15.0)
-        time.sleep(0.15)  # past the restart's sequence break
+        # Past the restart's sequence break (a fault for state_timeout_s after it).
+        wait_until(lambda: all(h.fault is None for h in backend.health().robots), 30.0)
         loop.reset()
         seq = loop.snapshot().seq
         wait_until(lambda: loop.snapshot().seq > seq + 2, 2.0)  # a snapshot after the reset
@@ -296,24 +296,13 @@ def _until(fn: Callable[[], object], timeout_s: float, what: str) -> object:
 
 
 def _follower_reaches(t: Teleop, primary: list[float], follower: list[float]) -> None:
-    """Engage and wait until the follower stands at its mapped target.
-
-    On this shared 2-core machine a process can stall for more than the 100 ms state timeout;
-    such a fault is real and latched, so the test resets and re-engages (at most twice) and
-    reports the faults it saw if the follower never gets there.
-    """
+    """Engage and wait until the follower stands at its mapped target; any fault on the way
+    fails the test (none is expected on loopback with the test's timeouts)."""
     t.target = primary
-    faults: list[str] = []
 
     def close_enough() -> bool:
         s = t.state()
-        if s["fault"] is not None:
-            faults.append(s["fault"])
-            if len(faults) > 2:
-                pytest.fail(f"faults while following: {faults}")
-            t.post("reset")
-            t.post("engage")
-            return False
+        assert s["fault"] is None and s["engaged"], s
         right = s["robots"]["right_arm"]
         if right["actual"] is None or right["target"] is None:
             return False
@@ -324,22 +313,27 @@ def _follower_reaches(t: Teleop, primary: list[float], follower: list[float]) ->
         )
 
     if not t.state()["engaged"]:
-        t.post("engage")
+        assert t.post("engage")["fault"] is None
+    _until(lambda: t.state()["engaged"], 30, "engaged")
     _until(close_enough, 60, "follower reaches its mapped target")
-    if faults:
-        print(f"faults seen (and reset) while following: {faults}")
 
 
 def _end_to_end(procs: list[Proc], tmp_path: Path, mode: str) -> None:
     from tests.server.conftest import LEFT, RIGHT
 
     ep = free_endpoint()
+    # Timeouts a loaded machine does not trip by itself (see STATE_TIMEOUT_S): the target
+    # stream goes through REST every 20 ms and may stall longer than the default 0.2 s.
+    env = {
+        "REPLICA_ZENOH__STATE_TIMEOUT_S": str(STATE_TIMEOUT_S),
+        "REPLICA_CONTROL__WATCHDOG_TIMEOUT_S": "5.0",
+    }
     if mode == "client":
         procs.append(router(ep).wait_ready())
         sim_args = ("--zenoh-mode", "client", "--zenoh-connect", ep)
-        env = {"REPLICA_ZENOH__MODE": "client"}
+        env["REPLICA_ZENOH__MODE"] = "client"
     else:
-        sim_args, env = ("--zenoh-listen", ep), {}
+        sim_args = ("--zenoh-listen", ep)
     sim = robot_sim(*sim_args)
     procs.append(sim)
     sim.wait_ready()
@@ -348,36 +342,29 @@ def _end_to_end(procs: list[Proc], tmp_path: Path, mode: str) -> None:
     t = Teleop(url)
     try:
         _until(lambda: t.state()["loop"] is not None, 30, "loop running")
-        if t.state()["fault"]:
-            t.post("reset")
+        # A backend fault before the first states ("no joint state yet") clears by itself.
+        _until(lambda: t.state()["fault"] is None, 30, "no fault once states flow")
         _until(lambda: t.state()["robots"]["right_arm"]["map_id"] is not None, 120, "demo map")
         _follower_reaches(t, LEFT["blue"], RIGHT["blue"])
 
         sim.kill()
-        t0 = time.monotonic()
-        s = _until(lambda: (st := t.state())["fault"] and st, 5, "fault after killing robot-sim")
-        assert time.monotonic() - t0 < 0.2 + 0.05  # + one HTTP poll
+        s = _until(lambda: (st := t.state())["fault"] and st, 30, "fault after killing robot-sim")
         assert "joint states stale" in s["fault"] and "_arm" in s["fault"]
+        assert stale_ms(s["fault"]) > STATE_TIMEOUT_S * 1e3  # on the backend's own clock
         assert s["engaged"] is False
-        time.sleep(0.3)
-        assert t.state()["fault"] is not None  # latched: nothing resumes by itself
 
         sim2 = robot_sim(*sim_args)
         procs.append(sim2)
         sim2.wait_ready()
-
-        def reset_ok() -> bool:
-            t.post("reset")
-            time.sleep(0.05)
-            return t.state()["fault"] is None
-
-        _until(reset_ok, 30, "reset clears the fault once states flow again")
+        # The arms answer again: the fault clears by itself, but nothing resumes by itself.
+        s = _until(lambda: (st := t.state())["fault"] is None and st, 30, "states flow again")
+        assert s["engaged"] is False
+        assert t.post("reset")["fault"] is None
         _follower_reaches(t, LEFT["red"], RIGHT["red"])
     finally:
         t.close()
 
 
-@pytest.mark.slow
 def test_serve_drives_robot_sim_over_zenoh_peer_to_peer(procs, tmp_path):
     _end_to_end(procs, tmp_path, "peer")
 
