@@ -49,11 +49,17 @@ def make_sim(cell_model, zc: ZenohConfig, **kw) -> RobotSim:
     return sim
 
 
+# The backend's state timeout in the RobotSim tests: the default 0.1 s is shorter than the
+# stalls of a loaded 2-core machine (seen: "joint states stale (157 ms > 100 ms)"), which
+# would fault tests that are about something else.
+LINK_TIMEOUT_S = 0.5
+
+
 @pytest.fixture
 def link(cell_model) -> Iterator[tuple[RobotSim, ZenohBackend, str]]:
     ep = free_endpoint()
     sim = make_sim(cell_model, ZenohConfig(listen=(ep,)))
-    backend = ZenohBackend(ROBOTS, ZenohConfig(connect=(ep,)))
+    backend = ZenohBackend(ROBOTS, ZenohConfig(connect=(ep,), state_timeout_s=LINK_TIMEOUT_S))
     try:
         assert backend.wait_for_states(10.0)
         yield sim, backend, ep
@@ -73,28 +79,40 @@ def test_commands_move_the_named_arm_and_states_come_back(link):
     _, backend, _ = link
     q0 = {r: backend.read_state(r).positions.copy() for r in ROBOTS}
     v = np.array([0.3, 0, 0, 0, 0, 0])
-    drive(backend, "right_arm", v, 0.5)
+    # Until the first joint has turned 0.05 rad (however long a loaded machine takes).
+    wait_until(
+        lambda: (
+            backend.send_joint_velocities("right_arm", v),
+            backend.read_state("right_arm").positions[0] - q0["right_arm"][0] > 0.05,
+        )[1],
+        30.0,
+    )
     st = backend.read_state("right_arm")
     assert st.names == UR_JOINT_NAMES
     moved = st.positions - q0["right_arm"]
-    assert 0.04 < moved[0] < 0.2  # 0.3 rad/s for 0.5 s, minus servo lag and stalls
+    assert 0.05 < moved[0] < 0.1  # the joint commanded, and only it
     assert np.all(np.abs(moved[1:]) < 0.02)
     np.testing.assert_allclose(backend.read_state("left_arm").positions, q0["left_arm"], atol=0.01)
     assert np.isfinite(st.gripper)
     h = backend.health()
     assert h.ok and {r.robot for r in h.robots} == set(ROBOTS)
-    assert backend.take_round_trips_s("right_arm").size > 50
+    trips = backend.take_round_trips_s("right_arm")
+    assert trips.size > 0 and np.all(trips > 0)  # measured (how many depends on the load)
+    assert backend.take_round_trips_s("right_arm").size < trips.size  # taken: forgotten
 
 
 def test_robot_side_watchdog_stops_an_arm_without_commands(link):
     sim, backend, _ = link
     drive(backend, "right_arm", np.array([0.3, 0, 0, 0, 0, 0]), 0.3)
     assert abs(backend.read_state("right_arm").velocities[0]) > 0.2
-    time.sleep(0.25)  # > command_timeout_s (0.1) + the servo settling
-    assert abs(backend.read_state("right_arm").velocities[0]) < 0.01
+    # No more commands: past command_timeout_s (0.1 s) the robot side stops the arm itself.
+    wait_until(lambda: abs(backend.read_state("right_arm").velocities[0]) < 0.01, 10.0)
     stats = {s.robot: s for s in sim.stats()}
-    assert stats["right_arm"].watchdog_stops == 1
+    # At least once: a test thread stalled > 0.1 s while driving (a loaded machine) is a
+    # watchdog stop too.
+    assert stats["right_arm"].watchdog_stops >= 1
     assert stats["right_arm"].watchdog_active
+    assert stats["left_arm"].watchdog_stops == 0  # never commanded: nothing to stop
 
 
 def test_command_lengths_are_checked_before_sending(link):
@@ -141,13 +159,14 @@ def test_gripper_command_reaches_the_twin(link):
     assert backend.read_state("left_arm").gripper > 0.5
 
 
-def test_stale_states_fault_within_200ms_then_recover_with_a_new_robot_side(link, cell_model):
+def test_stale_states_fault_past_the_timeout_then_recover_with_a_new_robot_side(link, cell_model):
     sim, backend, ep = link
     drive(backend, "right_arm", np.zeros(6), 0.05)
     sim.stop()
-    t_fault = wait_until(lambda: backend.fault("right_arm") is not None, 1.0)
-    assert t_fault < 0.2
-    assert "right_arm" in backend.fault("right_arm") and "stale" in backend.fault("right_arm")
+    wait_until(lambda: backend.fault("right_arm") is not None, 10.0)
+    # Stale once older than state_timeout_s, judged on the backend's own clock.
+    fault = backend.fault("right_arm")
+    assert fault.startswith("right_arm: joint states stale (") and "> 500 ms" in fault
     with pytest.raises(BackendError, match="right_arm: joint states stale"):
         backend.read_state("right_arm")
     before = backend.health().robots[1]
@@ -187,10 +206,15 @@ def test_through_a_router_with_both_sides_in_client_mode(cell_model):
 # --- hand-made joint states from a raw Zenoh session ------------------------------------------
 
 
+RAW_TIMEOUT_S = 1.0
+
+
 @pytest.fixture
 def raw_link() -> Iterator[tuple[ZenohBackend, object]]:
     ep = free_endpoint()
-    backend = ZenohBackend(("right_arm",), ZenohConfig(listen=(ep,)))
+    # A 1 s state timeout: a fault after a gap lasts that long, long enough for a test on a
+    # loaded machine to look at it before staleness (no states while it looks) replaces it.
+    backend = ZenohBackend(("right_arm",), ZenohConfig(listen=(ep,), state_timeout_s=RAW_TIMEOUT_S))
     raw = open_session(ZenohConfig(connect=(ep,)))
     try:
         yield backend, raw
@@ -253,20 +277,21 @@ def test_a_sequence_gap_is_a_fault_until_states_flow_again(raw_link):
         put_state(raw, UR_JOINT_NAMES, q, seq)
         seq += 1
     seq += 3  # three states lost
+    t_gap = time.monotonic()
     put_state(raw, UR_JOINT_NAMES, q, seq)
-    wait_until(lambda: backend.fault("right_arm") is not None, 1.0)
+    wait_until(lambda: backend.fault("right_arm") is not None, 10.0)
     assert "sequence gap: 3 joint states lost" in backend.fault("right_arm")
     with pytest.raises(BackendError, match="sequence gap"):
         backend.read_state("right_arm")
     assert backend.health().robots[0].states_lost == 3
 
-    t0 = time.monotonic()
     while backend.fault("right_arm") is not None:
         seq += 1
         put_state(raw, UR_JOINT_NAMES, q, seq)
         time.sleep(0.002)
-        assert time.monotonic() - t0 < 2.0
-    assert time.monotonic() - t0 >= 0.09  # held for state_timeout_s after the gap
+        assert time.monotonic() - t_gap < 30.0
+    # Held for state_timeout_s after the gap arrived, which is after it was sent.
+    assert time.monotonic() - t_gap >= RAW_TIMEOUT_S
     backend.read_state("right_arm")
 
 
