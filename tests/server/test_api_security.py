@@ -122,6 +122,22 @@ def test_token_is_generated_once_with_mode_0600(tmp_path):
     assert resolve_token(settings) == (token, False)
 
 
+def test_a_widened_token_file_is_narrowed_again_and_a_short_one_refused(tmp_path):
+    from server.errors import SettingsError
+
+    settings = make_settings(tmp_path, api_token=None)
+    token, _ = resolve_token(settings)
+    path = token_path(settings)
+    path.chmod(0o644)  # someone widened it
+    assert resolve_token(settings) == (token, False)
+    assert stat.S_IMODE(os.stat(path).st_mode) == 0o600
+    path.write_text("x" * 16 + "\n")  # MIN_TOKEN_CHARS: the shortest accepted
+    assert resolve_token(settings) == ("x" * 16, False)
+    path.write_text("x" * 15 + "\n")
+    with pytest.raises(SettingsError, match=r"api_token: .* holds no valid token"):
+        resolve_token(settings)
+
+
 async def test_generated_token_guards_the_api(tmp_path):
     settings = make_settings(tmp_path, api_token=None)
     token, _ = resolve_token(settings)

@@ -81,6 +81,13 @@ def test_stream_sends_paced_states_and_checks_the_token(live_server):
     for scheme in ("Basic", "Token", "X"):
         asyncio.run(refused(additional_headers={"Authorization": f"{scheme} {TOKEN}"}))
 
+    async def header_token(value: str):
+        async with websockets.connect(url, additional_headers={"Authorization": value}) as ws:
+            return json.loads(await ws.recv())["type"]
+
+    # The scheme is case-insensitive and may be followed by more than one space (RFC 9110).
+    assert asyncio.run(header_token(f"bearer  {TOKEN}")) == "state"
+
     async def query_token():
         async with websockets.connect(f"{url}?token={TOKEN}") as ws:
             return json.loads(await ws.recv())["type"]

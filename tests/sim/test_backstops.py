@@ -250,3 +250,29 @@ def test_joint_speed_limit_binds_in_the_loop_while_the_tcp_limit_does_not(make_l
     assert max(s.robots["left_arm"].commanded_mps for s in snaps) < 1.0  # far below 10 m/s
     # The QP alone would allow 2x the limit (hard_joint_speed_factor): the limiter holds it.
     assert limit * 0.8 < max(joint) <= limit * 1.05
+
+
+def test_workspace_clamp_holds_every_face_of_the_box_and_the_reach():
+    """A mapped target outside the box lands on the face it crossed (each of the six), one
+    beyond reach on the reach sphere (flange), and the result is always allowed."""
+    from sim.safety import Workspace
+
+    lo, hi = np.array([0.2, -0.2, 0.85]), np.array([1.0, 0.8, 1.45])
+    far = Workspace(lo=lo, hi=hi, shoulder=np.array([0.6, 0.3, 1.15]), reach_m=5.0)
+    centre = (lo + hi) / 2
+    for axis in range(3):
+        for bound, sign in ((lo, -1.0), (hi, 1.0)):
+            p = centre.copy()
+            p[axis] = bound[axis] + sign * 0.3
+            out = far.clamp(p, DOWN)
+            want = centre.copy()
+            want[axis] = bound[axis]
+            np.testing.assert_allclose(out, want, atol=1e-12, err_msg=f"axis {axis}")
+            assert far.violation(out, DOWN) is None
+    near = Workspace(lo=lo, hi=hi, shoulder=np.array([0.6, 0.3, 1.15]), reach_m=0.3)
+    p = np.array([0.95, 0.75, 1.0])  # in the box, beyond reach
+    assert "out of reach" in near.violation(p, DOWN)
+    out = near.clamp(p, DOWN)
+    assert near.violation(out, DOWN) is None
+    flange = near.flange(out, DOWN)
+    assert np.linalg.norm(flange - near.shoulder) == pytest.approx(0.3, abs=1e-6)
