@@ -122,6 +122,18 @@ def test_token_is_generated_once_with_mode_0600(tmp_path):
     assert resolve_token(settings) == (token, False)
 
 
+def test_a_configured_token_is_never_reported_as_generated(tmp_path):
+    settings = make_settings(tmp_path, api_token="  configured-token-0123456789  ")
+    assert resolve_token(settings) == ("configured-token-0123456789", False)
+    assert not token_path(settings).exists()
+
+
+def test_the_token_is_generated_in_a_data_dir_whose_parents_do_not_exist(tmp_path):
+    settings = make_settings(tmp_path, api_token=None, data_dir=tmp_path / "a" / "b" / "data")
+    token, generated = resolve_token(settings)
+    assert generated and token_path(settings).read_text().strip() == token
+
+
 def test_a_widened_token_file_is_narrowed_again_and_a_short_one_refused(tmp_path):
     from server.errors import SettingsError
 

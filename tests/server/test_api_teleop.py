@@ -234,3 +234,20 @@ async def test_demo_on_first_start_only(tmp_path):
     async with api(settings) as c:
         names = [w["name"] for w in (await c.get("/api/v1/workspaces")).json()["workspaces"]]
         assert names == ["left"]
+
+
+async def test_the_admission_boundaries(tmp_path):
+    """det J = 0 is a fold (the map collapses a direction); a max gradient equal to the limit
+    is within it."""
+    async with api(make_settings(tmp_path, control={"max_gradient": 5.0})) as c:
+        await c.post("/api/v1/workspaces", json=workspace("left", "left_arm", LEFT))
+        await c.post("/api/v1/workspaces", json=workspace("right", "right_arm", RIGHT))
+        map_id = await rdiff_map(c)
+        _stored_quality(c, map_id, folds=False, min_det=0.0)
+        await _refused_as_folding(c, map_id)
+        _stored_quality(c, map_id, min_det=0.5, max_gradient=5.0)
+        r = await c.put(f"{T}/followers/right_arm/map", json={"map_id": map_id})
+        assert r.status_code == 200, r.text
+        _stored_quality(c, map_id, max_gradient=5.0 + 1e-9)
+        r = await c.put(f"{T}/followers/right_arm/map", json={"map_id": map_id})
+        assert r.status_code == 409 and "max gradient" in r.json()["error"]["message"]

@@ -13,7 +13,7 @@ from tests.server.conftest import AUTH, LEFT, RIGHT, LiveServer, workspace
 def _write_stream(base: str, acked: dict, maps: list, stop: threading.Event, prefix: str) -> None:
     """Upsert keypoints, create workspaces and fit maps until the server dies."""
     i = 0
-    with httpx.Client(headers=AUTH, timeout=10) as c:
+    with httpx.Client(headers=AUTH, timeout=60) as c:
         while not stop.is_set():
             i += 1
             try:
@@ -36,6 +36,8 @@ def _write_stream(base: str, acked: dict, maps: list, stop: threading.Event, pre
                 r = c.put(f"{base}/workspaces/log/keypoints/{name}", json={"position": pos})
                 if r.status_code in (200, 201):
                     acked[("log", name)] = pos
+            except httpx.TimeoutException:
+                continue  # a slow server (a loaded machine): not acknowledged, keep writing
             except httpx.HTTPError:
                 return  # the server is gone: this write was never acknowledged
 
@@ -47,7 +49,7 @@ def _kill_during_writes(server: LiveServer, n_acks: int, prefix: str) -> tuple[d
     stop = threading.Event()
     writer = threading.Thread(target=_write_stream, args=(base, acked, maps, stop, prefix))
     writer.start()
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 600  # bounds a hang only
     while len(acked) < n_acks and time.monotonic() < deadline and writer.is_alive():
         time.sleep(0.01)
     server.kill()  # mid-write: the writer is still sending

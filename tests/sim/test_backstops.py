@@ -35,7 +35,7 @@ class WireRobot:
     def __init__(self, endpoint: str, positions: dict[str, Sequence[float]]) -> None:
         self.session = open_session(ZenohConfig(connect=(endpoint,)))
         self.positions = {r: np.asarray(q, dtype=float) for r, q in positions.items()}
-        self.commands: dict[str, list[tuple[int | None, np.ndarray]]] = {r: [] for r in positions}
+        self.commands: dict[str, list[tuple[tuple, np.ndarray]]] = {r: [] for r in positions}
         self._lock = threading.Lock()
         self.publishing = threading.Event()
         self.publishing.set()
@@ -52,9 +52,9 @@ class WireRobot:
         self._thread.start()
 
     def _on_command(self, robot: str, sample) -> None:
-        seq, _ = read_stamps(sample)
+        stamps = read_stamps(sample)  # (seq, 0) on a command
         with self._lock:
-            self.commands[robot].append((seq, decode_float64_array(sample.payload.to_bytes())))
+            self.commands[robot].append((stamps, decode_float64_array(sample.payload.to_bytes())))
 
     def _publish(self) -> None:
         seq = 0
@@ -67,7 +67,7 @@ class WireRobot:
                 att = struct.pack(STAMP_FORMAT, seq, 0)
                 self.session.put(self._state_keys[robot], payload, attachment=att)
 
-    def received(self, robot: str) -> list[tuple[int | None, np.ndarray]]:
+    def received(self, robot: str) -> list[tuple[tuple, np.ndarray]]:
         with self._lock:
             return list(self.commands[robot])
 
@@ -174,7 +174,7 @@ def test_one_zero_command_goes_out_on_the_wire_when_a_fault_begins(cell):
         assert len(zeros) == 1, [v.tolist() for v in values]
         assert zeros[0] == len(values) - 2  # the fault's zero, then the marker
         assert all(np.array_equal(v, moving) for v in values[: zeros[0]])
-        assert seqs[zeros[0]] == 0  # not a loop command: no command seq
+        assert seqs[zeros[0]] == (0, 0)  # not a loop command: no command seq
     finally:
         robot.close()
         backend.close()
@@ -276,3 +276,24 @@ def test_workspace_clamp_holds_every_face_of_the_box_and_the_reach():
     assert near.violation(out, DOWN) is None
     flange = near.flange(out, DOWN)
     assert np.linalg.norm(flange - near.shoulder) == pytest.approx(0.3, abs=1e-6)
+
+
+def test_a_broken_session_never_raises_into_the_control_loop(cell):
+    """Publishing on a session that died (here: closed under the backend) is recorded, not
+    raised: neither a command nor the zero a fault sends may throw into the loop's thread."""
+    ep = free_endpoint()
+    backend = ZenohBackend(("right_arm",), ZenohConfig(listen=(ep,), state_timeout_s=1.0))
+    robot = WireRobot(ep, {"right_arm": cell.arm("right_arm").home_q})
+    try:
+        assert backend.wait_for_states(10.0)
+        robot.close()  # no more states from here on
+        backend.session.close()
+        backend.send_joint_velocities("right_arm", np.zeros(6))  # fresh state: it publishes
+        assert "publish on 'right_arm/forward_velocity_controller/commands' failed" in (
+            backend.health().robots[0].last_error
+        )
+        # The state goes stale: the fault's zero command fails to publish too, silently.
+        wait_until(lambda: backend.fault("right_arm") is not None, 10.0)
+        assert "stale" in backend.fault("right_arm")
+    finally:
+        backend.close()

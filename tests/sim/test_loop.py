@@ -344,7 +344,7 @@ def test_backend_failure_stops_and_disengages(make_loop):
     loop, backend = engaged_at_home(make_loop)
     backend.close()
     s = loop.run_ticks(1)
-    assert not s.engaged
+    assert s.engaged is False  # a bool in the snapshot (and the API), not just falsy
     assert s.fault.startswith("backend:") and "closed" in s.fault
     assert s.robots["left_arm"].actual_position is None
 

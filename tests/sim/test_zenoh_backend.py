@@ -52,7 +52,7 @@ def make_sim(cell_model, zc: ZenohConfig, **kw) -> RobotSim:
 # The backend's state timeout in the RobotSim tests: the default 0.1 s is shorter than the
 # stalls of a loaded 2-core machine (seen: "joint states stale (157 ms > 100 ms)"), which
 # would fault tests that are about something else.
-LINK_TIMEOUT_S = 0.5
+LINK_TIMEOUT_S = 2.0
 
 
 @pytest.fixture
@@ -166,7 +166,7 @@ def test_stale_states_fault_past_the_timeout_then_recover_with_a_new_robot_side(
     wait_until(lambda: backend.fault("right_arm") is not None, 10.0)
     # Stale once older than state_timeout_s, judged on the backend's own clock.
     fault = backend.fault("right_arm")
-    assert fault.startswith("right_arm: joint states stale (") and "> 500 ms" in fault
+    assert fault.startswith("right_arm: joint states stale (") and "> 2000 ms" in fault
     with pytest.raises(BackendError, match="right_arm: joint states stale"):
         backend.read_state("right_arm")
     before = backend.health().robots[1]

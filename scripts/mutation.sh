@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# Mutation testing of the safety code with mutmut ([tool.mutmut] in pyproject.toml), one
+# module at a time, each capped in time; not part of the default test run (docs/testing.md).
+#
+#   bash scripts/mutation.sh                    # every module below
+#   bash scripts/mutation.sh sim.safety auth    # some of them
+#
+# MUTATION_CAP_S: time cap per module [s] (default 1800). MUTATION_CHILDREN: mutants run at
+# once (default 1: the machine's cores are shared). Prints the surviving mutants per module;
+# `.venv/bin/mutmut show NAME` shows one. Results stay in .mutants/ (reused on the next run).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+[ -x .venv/bin/mutmut ] || .venv/bin/python -m pip install -q -e '.[dev,mutation]'
+export MUJOCO_GL="${MUJOCO_GL:-egl}"
+cap="${MUTATION_CAP_S:-1800}"
+children="${MUTATION_CHILDREN:-1}"
+
+# module -> the functions mutated (mutmut names: module.x_function, module.xǁClassǁmethod):
+# the decisions of the safety code, not its plumbing (logging, snapshots, statistics).
+declare -A globs=(
+  [sim.safety]="sim.safety.*"
+  [sim.loop]="sim.loop.xǁControlLoopǁestop__* sim.loop.xǁControlLoopǁengage__* sim.loop.xǁControlLoopǁdisengage__* sim.loop.xǁControlLoopǁreset__* sim.loop.xǁControlLoopǁ_admit__* sim.loop.xǁControlLoopǁ_on_fault__*"
+  [sim.zenoh_backend]="sim.zenoh_backend.xǁZenohBackendǁ_update_fault__* sim.zenoh_backend.xǁZenohBackendǁ_send_zero__* sim.zenoh_backend.xǁZenohBackendǁ_gap__* sim.zenoh_backend.xǁZenohBackendǁread_state__* sim.zenoh_backend.xǁZenohBackendǁsend_joint_velocities__*"
+  [auth]="server.auth.*"
+  [store]="server.store.*"
+  [teleop]="server.services.teleop.xǁTeleopServiceǁ_admit__*"
+)
+order=(sim.safety auth store teleop sim.zenoh_backend sim.loop)
+[ "$#" -gt 0 ] && order=("$@")
+
+for m in "${order[@]}"; do
+  [ -n "${globs[$m]:-}" ] || { echo "mutation.sh: unknown module '$m' (known: ${!globs[*]})" >&2; exit 2; }
+done
+
+for m in "${order[@]}"; do
+  echo "== $m (cap ${cap} s)"
+  start=$(date +%s)
+  # shellcheck disable=SC2086  # the globs are separate arguments
+  if timeout --kill-after=30 "$cap" .venv/bin/mutmut run --max-children "$children" ${globs[$m]} \
+      > ".mutants-$m.log" 2>&1; then
+    status="finished"
+  else
+    status="stopped (exit $?; see .mutants-$m.log)"
+  fi
+  echo "   $status after $(( $(date +%s) - start )) s"
+  .venv/bin/python scripts/mutation_report.py ${globs[$m]}
+done
