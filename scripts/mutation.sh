@@ -32,15 +32,16 @@ for m in "${order[@]}"; do
   [ -n "${globs[$m]:-}" ] || { echo "mutation.sh: unknown module '$m' (known: ${!globs[*]})" >&2; exit 2; }
 done
 
+mkdir -p .mutants
 for m in "${order[@]}"; do
   echo "== $m (cap ${cap} s)"
   start=$(date +%s)
   # shellcheck disable=SC2086  # the globs are separate arguments
   if timeout --kill-after=30 "$cap" .venv/bin/mutmut run --max-children "$children" ${globs[$m]} \
-      > ".mutants-$m.log" 2>&1; then
+      > ".mutants/log-$m.txt" 2>&1; then
     status="finished"
   else
-    status="stopped (exit $?; see .mutants-$m.log)"
+    status="stopped (exit $?; see .mutants/log-$m.txt)"
   fi
   echo "   $status after $(( $(date +%s) - start )) s"
   .venv/bin/python scripts/mutation_report.py ${globs[$m]}

@@ -20,6 +20,7 @@ from sim.config import DOWN_WXYZ, EXP1_LEFT, HOME_TCP_M
 from sim.safety import SpeedLimiter
 from sim.zenoh_backend import STAMP_FORMAT, ZenohBackend, read_stamps
 from sim.zenoh_session import COMMAND_TOPIC, STATE_TOPIC, UR_JOINT_NAMES, ZenohConfig, open_session
+from tests.sim.maps import AffineTestMap
 from tests.sim.test_zenoh_backend import free_endpoint, wait_until
 
 DOWN = np.array(DOWN_WXYZ)
@@ -297,3 +298,67 @@ def test_a_broken_session_never_raises_into_the_control_loop(cell):
         assert "stale" in backend.fault("right_arm")
     finally:
         backend.close()
+
+
+class _BrokenBeyond(AffineTestMap):
+    """The identity that turns non-finite beyond y = y_max (a map gone bad mid-run)."""
+
+    def __init__(self, y_max: float) -> None:
+        super().__init__(np.eye(3), np.zeros(3))
+        self.y_max = y_max
+
+    def _position(self, P: np.ndarray) -> np.ndarray:
+        out = super()._position(P)
+        out[P[:, 1] > self.y_max] = np.nan
+        return out
+
+
+def test_a_control_fault_zeroes_every_arm_in_the_tick_it_happens(cell, paper_ik_model):
+    """A follower's map fails mid-run: in that very tick every arm gets zero (seen on the wire,
+    before any further tick), and the loop then holds them stopped and disengaged."""
+    ep = free_endpoint()
+    backend = ZenohBackend(ROBOTS, ZenohConfig(listen=(ep,), state_timeout_s=30.0))
+    robot = WireRobot(ep, _home_positions(cell))
+    try:
+        assert backend.wait_for_states(10.0)
+        loop = ControlLoop(
+            cell, backend, LoopConfig(watchdog_timeout_s=30.0), ik_model=paper_ik_model
+        )
+        loop.set_follower_map("right_arm", _BrokenBeyond(0.35), force=True)
+        start = np.array(EXP1_LEFT["blue"])  # y = 0.16
+        loop.set_primary_target(start, DOWN)
+        loop.engage()
+        for _ in range(20):
+            loop.set_primary_target(start, DOWN)
+            loop.run_ticks(1)
+        wait_until(lambda: all(np.abs(robot.last(r)).max() > 1e-3 for r in ROBOTS), 10.0)
+        loop.set_primary_target(np.array(EXP1_LEFT["red"]), DOWN)  # y = 0.48: the map fails
+        s = loop.run_ticks(1)
+        assert s.fault.startswith("control: TargetError") and s.engaged is False
+        wait_until(lambda: all(not robot.last(r).any() for r in ROBOTS), 10.0)
+        for _ in range(50):  # the loop keeps ticking, stopped, without a second fault
+            s = loop.run_ticks(1)
+        assert s.fault.startswith("control: TargetError") and s.engaged is False
+        assert all(not robot.last(r).any() for r in ROBOTS)
+    finally:
+        robot.close()
+        backend.close()
+
+
+def test_disengage_and_reset_leave_plain_booleans_and_no_arm_fault(make_loop):
+    loop, _ = make_loop()
+    s = loop.run_ticks(1)
+    loop.reset()  # before any target: nothing to clear, and nothing made up
+    s = loop.run_ticks(1)
+    assert s.estop is False and s.engaged is False and s.fault is None
+    assert all(r.fault is None for r in s.robots.values())
+    loop.set_primary_target(HOME, DOWN)
+    loop.engage()
+    assert loop.run_ticks(1).engaged is True
+    loop.disengage()
+    s = loop.run_ticks(1)
+    assert s.engaged is False and s.fault is None
+    loop.estop()
+    loop.reset()
+    s = loop.run_ticks(1)
+    assert s.estop is False and s.engaged is False and s.fault is None

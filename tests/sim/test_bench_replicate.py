@@ -62,8 +62,9 @@ def test_machine_floor_runs_the_loops_schedule():
     from server.bench.replicate import machine_floor
 
     floor = machine_floor(0.0003, 500.0, 0.4)
-    # 0.4 s at 500 Hz: ~200 periods (skipped slots after a stall make it fewer, never more).
-    assert 100 <= floor["ticks"] <= 201
+    # 0.4 s at 500 Hz: ~200 periods; skipped slots after a stall make it fewer, never more
+    # (a loaded machine: fewer than 100 seen), and how many is the benchmark's question.
+    assert 1 <= floor["ticks"] <= 201
     assert 0 <= floor["deadline_misses"] <= floor["ticks"]
     assert floor["deadline_miss_rate"] == floor["deadline_misses"] / floor["ticks"]
     assert floor["work_ms"] == pytest.approx(0.3)
