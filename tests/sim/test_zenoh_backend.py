@@ -317,15 +317,20 @@ def _echoed(backend: ZenohBackend, robot: str, seq: int) -> bool:
 
 
 def test_a_command_completing_the_set_ticks_at_once_even_after_a_clock_tick(cell_model):
-    """At 2 Hz (0.5 s periods; a command tick may come half a period after the last tick):
+    """At 1 Hz (1 s periods; a command tick may come half a period after the last tick):
     the left arm's command alone is applied by a clock tick; the right arm's command that
     follows is then a complete set by itself, applied half a period later rather than with
     the next clock tick a whole period later."""
     ep = free_endpoint()
-    sim = make_sim(cell_model, ZenohConfig(listen=(ep,)), rate_hz=2.0, command_timeout_s=3.0)
-    # states come every 0.5 s: with the default 0.1 s state timeout the backend would fault the
-    # links between ticks and suppress the commands (then an echo of an older command passes)
-    backend = ZenohBackend(ROBOTS, ZenohConfig(connect=(ep,), state_timeout_s=2.0))
+    # 1 Hz, not faster: the bounds below are fractions of the period, and the stalls of a
+    # loaded 2-core machine (0.1-0.2 s seen) must stay well inside them.
+    period = 1.0
+    sim = make_sim(
+        cell_model, ZenohConfig(listen=(ep,)), rate_hz=1 / period, command_timeout_s=6 * period
+    )
+    # states come once a period: with the default 0.1 s state timeout the backend would fault
+    # the links between ticks and suppress the commands (then an echo of an older command passes)
+    backend = ZenohBackend(ROBOTS, ZenohConfig(connect=(ep,), state_timeout_s=4 * period))
     try:
         assert backend.wait_for_states(10.0)
         v = np.zeros(6)
@@ -334,22 +339,24 @@ def test_a_command_completing_the_set_ticks_at_once_even_after_a_clock_tick(cell
         for robot in ROBOTS:
             backend.send_joint_velocities(robot, v)
         seqs = {robot: backend._links[robot].command_seq for robot in ROBOTS}
-        wait_until(lambda: all(_echoed(backend, r, seqs[r]) for r in ROBOTS), 3.0)
+        wait_until(lambda: all(_echoed(backend, r, seqs[r]) for r in ROBOTS), 6 * period)
         for robot in ROBOTS:
             backend.send_joint_velocities(robot, v)
         right_seq = backend._links["right_arm"].command_seq
         # A full set: one command tick, at most half a period after the last tick.
-        assert wait_until(lambda: _echoed(backend, "right_arm", right_seq), 2.0) < 0.4
+        assert wait_until(lambda: _echoed(backend, "right_arm", right_seq), 4 * period) < (
+            0.8 * period
+        )
         backend.send_joint_velocities("left_arm", v)
         left_seq = backend._links["left_arm"].command_seq
         # Not a full set: the clock tick (1.5 periods after the command tick) applies it.
-        wait_until(lambda: _echoed(backend, "left_arm", left_seq), 2.0)
+        wait_until(lambda: _echoed(backend, "left_arm", left_seq), 4 * period)
         with sim._tick_lock:
             t_clock = sim._last
         t_send = time.monotonic()
         backend.send_joint_velocities("right_arm", v)
         right_seq = backend._links["right_arm"].command_seq
-        wait_until(lambda: _echoed(backend, "right_arm", right_seq), 2.0)
+        wait_until(lambda: _echoed(backend, "right_arm", right_seq), 4 * period)
         with sim._tick_lock:
             t_tick = sim._last
         assert backend._links["right_arm"].commands_suppressed == 0
@@ -357,10 +364,10 @@ def test_a_command_completing_the_set_ticks_at_once_even_after_a_clock_tick(cell
         # on a loaded machine the echo can reach the test late, and a command sent half a period
         # or more after the clock tick is rightly applied at once.)
         gap, sent_after = t_tick - t_clock, t_send - t_clock
-        if sent_after < 0.2:
-            assert 0.2 < gap < 0.4, (gap, sent_after)
+        if sent_after < 0.4 * period:
+            assert 0.4 * period < gap < 0.8 * period, (gap, sent_after)
         else:
-            assert t_tick - t_send < 0.1 and gap >= 0.25, (gap, sent_after)
+            assert t_tick - t_send < 0.2 * period and gap >= 0.5 * period, (gap, sent_after)
     finally:
         backend.close()
         sim.stop()
