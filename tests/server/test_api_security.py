@@ -42,6 +42,21 @@ async def test_every_api_route_needs_the_token(tmp_path):
                 assert r.headers["www-authenticate"] == "Bearer"
 
 
+async def test_the_right_token_under_another_scheme_is_refused(tmp_path):
+    """Only `Bearer <token>` (scheme case-insensitive, RFC 9110) opens the API: the right
+    token sent bare, as Basic, Token or glued to the scheme is a 401."""
+    from tests.server.conftest import TOKEN
+
+    async with api(make_settings(tmp_path), headers={}) as c:
+        for value in (f"Bearer {TOKEN}", f"bearer {TOKEN}", f"BEARER  {TOKEN}"):
+            r = await c.get("/api/v1/workspaces", headers={"Authorization": value})
+            assert r.status_code == 200, value
+        for value in (TOKEN, f"Basic {TOKEN}", f"Token {TOKEN}", f"Bearer{TOKEN}", f"X {TOKEN}"):
+            r = await c.get("/api/v1/workspaces", headers={"Authorization": value})
+            assert r.status_code == 401, value
+            assert r.json()["error"]["code"] == "unauthorized"
+
+
 async def test_health_needs_no_token(tmp_path):
     async with api(make_settings(tmp_path), headers={}) as c:
         assert (await c.get("/healthz")).json() == {"status": "ok"}
@@ -105,6 +120,34 @@ def test_token_is_generated_once_with_mode_0600(tmp_path):
     mode = stat.S_IMODE(os.stat(token_path(settings)).st_mode)
     assert mode == 0o600
     assert resolve_token(settings) == (token, False)
+
+
+def test_a_configured_token_is_never_reported_as_generated(tmp_path):
+    settings = make_settings(tmp_path, api_token="  configured-token-0123456789  ")
+    assert resolve_token(settings) == ("configured-token-0123456789", False)
+    assert not token_path(settings).exists()
+
+
+def test_the_token_is_generated_in_a_data_dir_whose_parents_do_not_exist(tmp_path):
+    settings = make_settings(tmp_path, api_token=None, data_dir=tmp_path / "a" / "b" / "data")
+    token, generated = resolve_token(settings)
+    assert generated and token_path(settings).read_text().strip() == token
+
+
+def test_a_widened_token_file_is_narrowed_again_and_a_short_one_refused(tmp_path):
+    from server.errors import SettingsError
+
+    settings = make_settings(tmp_path, api_token=None)
+    token, _ = resolve_token(settings)
+    path = token_path(settings)
+    path.chmod(0o644)  # someone widened it
+    assert resolve_token(settings) == (token, False)
+    assert stat.S_IMODE(os.stat(path).st_mode) == 0o600
+    path.write_text("x" * 16 + "\n")  # MIN_TOKEN_CHARS: the shortest accepted
+    assert resolve_token(settings) == ("x" * 16, False)
+    path.write_text("x" * 15 + "\n")
+    with pytest.raises(SettingsError, match=r"api_token: .* holds no valid token"):
+        resolve_token(settings)
 
 
 async def test_generated_token_guards_the_api(tmp_path):
