@@ -9,8 +9,9 @@
 #   docker compose -f docker/compose.yaml --profile ros2 up -d   # ... + the ROS 2 bridge
 #
 # Variables (shell or docker/.env): REPLICA_API_TOKEN (required), CELL_NAMESPACE (the bridge's
-# ROS namespace, empty by default), ROS_DOMAIN_ID (0), ZENOH_VERSION (the router and bridge
-# image tag), UI_BIND (127.0.0.1: the operator UI has no login), ZENOH_BIND (127.0.0.1).
+# ROS namespace, empty by default), ROS_DOMAIN_ID (0), ROS_DISTRO (jazzy; humble for a Humble
+# robot PC), ZENOH_VERSION (the router and bridge image tag), UI_BIND (127.0.0.1: the operator
+# UI has no login), ZENOH_BIND (127.0.0.1).
 name: replica
 
 x-replica-image: &replica-image
@@ -60,6 +61,11 @@ services:
     network_mode: host
     environment:
       ROS_DOMAIN_ID: ${ROS_DOMAIN_ID:-0}
+      # The robot PC's ROS 2 distribution: ros_discovery_info carries 16-byte gids from Iron on
+      # and 24-byte ones before (humble); a wrong value leaves every topic unrouted.
+      ROS_DISTRO: ${ROS_DISTRO:-jazzy}
+    # The same config file and flags as the interop suite (scripts/interop.sh), which runs it
+    # through this plugin version against a DDS driver (docs/real-arm.md).
     volumes:
       - ./zenoh-bridge-ros2dds.json5:/etc/zenoh-bridge-ros2dds.json5:ro
     command:

@@ -5,6 +5,13 @@ Starts `replica robot-sim` in another process on a free loopback port, drives ev
 publishing it to receiving the first joint state that reports it applied. Also counts lost
 messages (commands the robot side never saw, gaps in the state stream) and the CPU used by
 each process. Targets on loopback: p99 <= 2 ms, nothing lost over 60 s.
+
+`--via-bridge` then measures the same through zenoh-bridge-ros2dds and DDS, in the same run:
+the bridge (a router on a free loopback port, the one config of docker/compose.yaml) and the
+DDS driver of `interop.dds_driver` instead of robot-sim. The bridge drops Zenoh attachments, so
+the round trip is matched from both ends instead: the driver records each command it decoded
+(its values, and the header stamp of the first joint state that reported it applied), the bench
+records when it sent each command and when each stamped state arrived. Target: p99 <= 3 ms.
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -26,6 +34,7 @@ import numpy as np
 from server.bench.report import add_output_arguments, format_table, write_json
 
 TARGET_P99_MS = 2.0
+TARGET_BRIDGE_P99_MS = 3.0
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -35,6 +44,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add("--rate-hz", type=float, default=500.0, help="command rate per arm [Hz] (default 500)")
     add("--robots", default="left_arm,right_arm", help="comma-separated arms (default both)")
     add("--fixed-rate", action="store_true", help="robot-sim ticks on its clock only")
+    add(
+        "--via-bridge",
+        action="store_true",
+        help="also through zenoh-bridge-ros2dds and DDS (needs `bash scripts/interop.sh` once)",
+    )
     add_output_arguments(parser)
 
 
@@ -114,26 +128,9 @@ def measure(
         if not backend.wait_for_states(10.0):
             raise ServerError(f"bench zenoh: no joint states from robot-sim at {endpoint}")
         me, sim = psutil.Process(), psutil.Process(sim_pid)
-        period = 1.0 / rate_hz
-        rng = np.random.default_rng(0)
-        phase = rng.uniform(0, 2 * np.pi, size=6)
 
         def drive(seconds: float) -> tuple[int, float]:
-            t0 = time.monotonic()
-            k = 0
-            while True:
-                deadline = t0 + k * period
-                now = time.monotonic()
-                if deadline - t0 >= seconds:
-                    time.sleep(max(0.0, t0 + seconds - now))
-                    return k, time.monotonic() - t0
-                if deadline > now:
-                    time.sleep(deadline - now)
-                # Slow sinusoidal joint speeds: the arms move a little and stay in range.
-                v = 0.05 * np.sin(2 * np.pi * 0.5 * k * period + phase)
-                for robot in robots:
-                    backend.send_joint_velocities(robot, v)
-                k += 1
+            return _drive(backend, robots, seconds, rate_hz)
 
         drive(warmup_s)
         for robot in robots:
@@ -204,6 +201,172 @@ def measure(
     }
 
 
+def measure_via_bridge(
+    endpoint: str,
+    robots: tuple[str, ...],
+    *,
+    duration_s: float,
+    warmup_s: float,
+    rate_hz: float,
+    driver: Any,
+    bridge_pid: int,
+    record: Path,
+) -> dict[str, Any]:
+    """Drive `robots` through the bridge at `endpoint` to the DDS `driver` (a started
+    `server.bench.ros2_bridge.Child` writing `record` when stopped); the bench's results."""
+    import psutil
+
+    from server.errors import ServerError
+    from sim.cdr import CdrError, decode_joint_state
+    from sim.zenoh_backend import ZenohBackend
+    from sim.zenoh_session import STATE_TOPIC, ZenohConfig
+
+    backend = ZenohBackend(robots, ZenohConfig(connect=(endpoint,)))
+    arrivals: dict[str, dict[float, float]] = {r: {} for r in robots}
+
+    def on_state(robot: str, sample: Any) -> None:
+        now = time.monotonic()
+        with contextlib.suppress(CdrError):  # the backend counts malformed states
+            arrivals[robot].setdefault(decode_joint_state(sample.payload.to_bytes()).stamp_s, now)
+
+    subs = [
+        backend.session.declare_subscriber(
+            backend.config.key(r, STATE_TOPIC), lambda s, r=r: on_state(r, s)
+        )
+        for r in robots
+    ]
+    log: list[tuple[str, float, tuple[float, ...]]] = []
+    try:
+        # DDS discovery through the bridge takes a few seconds on a fresh start.
+        if not backend.wait_for_states(30.0):
+            raise ServerError(f"bench zenoh: no joint states through the bridge at {endpoint}")
+        me = psutil.Process()
+        procs = {"bridge": psutil.Process(bridge_pid), "driver": psutil.Process(driver.proc.pid)}
+        _drive(backend, robots, warmup_s, rate_hz, log)
+        first_measured = len(log)
+        before = backend.health()
+        cpu0 = {"bench": _cpu_s(me), **{k: _cpu_s(p) for k, p in procs.items()}}
+        wall0 = time.monotonic()
+        ticks, elapsed = _drive(backend, robots, duration_s, rate_hz, log)
+        time.sleep(0.05)  # the last commands' states are in flight
+        wall = time.monotonic() - wall0
+        cpu = {"bench": _cpu_s(me), **{k: _cpu_s(p) for k, p in procs.items()}}
+        after = backend.health()
+    finally:
+        for sub in subs:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        backend.close()
+    driver.stop()
+    if not record.is_file():
+        raise ServerError(f"bench zenoh: the DDS driver wrote no record: {''.join(driver.lines)}")
+    import json
+
+    decoded = json.loads(record.read_text())
+    rt, counts = _match_round_trips(log, first_measured, decoded["commands"], arrivals)
+    suppressed = sum(
+        a.commands_suppressed - b.commands_suppressed
+        for a, b in zip(after.robots, before.robots, strict=True)
+    )
+    suppressed_all = sum(a.commands_suppressed for a in after.robots)
+    # Every command put on the wire (warm-up included) that the driver never decoded.
+    commands_lost = max(len(log) - suppressed_all - counts["matched"], 0)
+    rt_ms = np.array(rt) * 1e3
+    res = {
+        "path": "zenoh -> zenoh-bridge-ros2dds -> DDS -> interop.dds_driver",
+        "arms": len(robots),
+        "robots": list(robots),
+        "duration_s": elapsed,
+        "rate_hz": ticks / elapsed if elapsed > 0 else 0.0,
+        "rate_hz_requested": rate_hz,
+        "messages_sent": len(log) - first_measured,
+        "messages_lost": int(commands_lost + counts["states_lost"]),
+        "commands_lost": int(commands_lost),
+        "commands_decoded_not_sent": counts["unmatched"],
+        "states_lost": counts["states_lost"],
+        "commands_suppressed_by_faults": int(suppressed),
+        "round_trips": len(rt_ms),
+        "round_trip_ms_p50": _pct(rt_ms, 50),
+        "round_trip_ms_p90": _pct(rt_ms, 90),
+        "round_trip_ms_p99": _pct(rt_ms, 99),
+        "round_trip_ms_max": float(rt_ms.max()) if len(rt_ms) else float("nan"),
+        **{f"cpu_percent_{k}": 100.0 * (cpu[k] - cpu0[k]) / wall for k in cpu},
+        "driver_ticks": int(decoded["ticks"]),
+        "target_round_trip_ms_p99": TARGET_BRIDGE_P99_MS,
+    }
+    res["meets_target"] = bool(
+        len(rt_ms)
+        and res["round_trip_ms_p99"] <= TARGET_BRIDGE_P99_MS
+        and res["messages_lost"] + suppressed == 0
+    )
+    return res
+
+
+def _match_round_trips(
+    log: list[tuple[str, float, tuple[float, ...]]],
+    first_measured: int,
+    decoded: list[dict[str, Any]],
+    arrivals: dict[str, dict[float, float]],
+) -> tuple[list[float], dict[str, int]]:
+    """Pair the commands sent (`log`) with those the driver decoded, by exact values in
+    order (so a lost command shows as a value never decoded), and each applied one with the
+    arrival of its state. Round trips [s] of the measured commands, and the counts."""
+    from collections import deque
+
+    queues: dict[tuple[str, tuple[float, ...]], deque[int]] = {}
+    for i, (robot, _, values) in enumerate(log):
+        queues.setdefault((robot, values), deque()).append(i)
+    rt: list[float] = []
+    counts = {"matched": 0, "unmatched": 0, "states_lost": 0}
+    for cmd in decoded:
+        queue = queues.get((cmd["robot"], tuple(cmd["data"])))
+        if not queue:
+            counts["unmatched"] += 1  # e.g. the zero command sent on close
+            continue
+        i = queue.popleft()
+        counts["matched"] += 1
+        stamp = cmd["applied_stamp"]
+        if i < first_measured or stamp is None:  # warm-up, or superseded before a tick
+            continue
+        # The same float as sim.cdr.decode_joint_state computes from the header.
+        arrived = arrivals[cmd["robot"]].get(float(stamp[0]) + float(stamp[1]) * 1e-9)
+        if arrived is None:
+            counts["states_lost"] += 1
+            continue
+        rt.append(arrived - log[i][1])
+    return rt, counts
+
+
+def _drive(
+    backend: Any,
+    robots: tuple[str, ...],
+    seconds: float,
+    rate_hz: float,
+    log: list[tuple[str, float, tuple[float, ...]]] | None = None,
+) -> tuple[int, float]:
+    """Command every arm at rate_hz for seconds; (commands per arm, elapsed s). With `log`,
+    each command's (robot, monotonic send time, values) is appended to it."""
+    period = 1.0 / rate_hz
+    phase = np.random.default_rng(0).uniform(0, 2 * np.pi, size=6)
+    t0 = time.monotonic()
+    k = 0
+    while True:
+        deadline = t0 + k * period
+        now = time.monotonic()
+        if deadline - t0 >= seconds:
+            time.sleep(max(0.0, t0 + seconds - now))
+            return k, time.monotonic() - t0
+        if deadline > now:
+            time.sleep(deadline - now)
+        # Slow sinusoidal joint speeds: the arms move a little and stay in range.
+        v = 0.05 * np.sin(2 * np.pi * 0.5 * k * period + phase)
+        for robot in robots:
+            if log is not None:
+                log.append((robot, time.monotonic(), tuple(v.tolist())))
+            backend.send_joint_velocities(robot, v)
+        k += 1
+
+
 def _pct(values: np.ndarray, q: float) -> float:
     return float(np.percentile(values, q)) if len(values) else float("nan")
 
@@ -214,6 +377,10 @@ def run(args: argparse.Namespace) -> int:
     if not args.duration > 0 or not args.rate_hz > 0 or args.warmup < 0:
         raise SettingsError("--duration and --rate-hz must be > 0, --warmup >= 0")
     robots = tuple(r.strip() for r in args.robots.split(",") if r.strip())
+    if args.via_bridge:
+        from server.bench.ros2_bridge import bridge_binary
+
+        bridge_binary()  # fails now, with how to build it, rather than after the direct run
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     extra = ("--fixed-rate",) if args.fixed_rate else ()
     with robot_sim_process(endpoint, ",".join(robots), extra=extra) as proc:
@@ -255,5 +422,67 @@ def run(args: argparse.Namespace) -> int:
             ],
         )
     )
+    if args.via_bridge:
+        res["via_bridge"] = _run_via_bridge(args, robots)
+        _print_comparison(res)
     write_json(args.json, "zenoh", res)
     return 0
+
+
+def _run_via_bridge(args: argparse.Namespace, robots: tuple[str, ...]) -> dict[str, Any]:
+    import tempfile
+
+    from server.bench.ros2_bridge import bridge_and_driver
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with tempfile.TemporaryDirectory(prefix="replica-bench-") as tmp:
+        record = Path(tmp) / "driver.json"
+        with bridge_and_driver(endpoint, ",".join(robots), record=record) as (bridge, driver):
+            return measure_via_bridge(
+                endpoint,
+                robots,
+                duration_s=args.duration,
+                warmup_s=args.warmup,
+                rate_hz=args.rate_hz,
+                driver=driver,
+                bridge_pid=bridge.proc.pid,
+                record=record,
+            )
+
+
+def _print_comparison(res: dict[str, Any]) -> None:
+    bridge = res["via_bridge"]
+    rows = [
+        [
+            name,
+            *(r[k] for k in ("round_trips", "round_trip_ms_p50", "round_trip_ms_p99")),
+            *(r[k] for k in ("round_trip_ms_max", "messages_lost")),
+            r["commands_suppressed_by_faults"],
+            target,
+        ]
+        for name, r, target in (
+            ("zenoh -> robot-sim", res, TARGET_P99_MS),
+            ("zenoh -> bridge -> DDS driver", bridge, TARGET_BRIDGE_P99_MS),
+        )
+    ]
+    print(
+        format_table(
+            ["path", "round trips", "p50 ms", "p99 ms", "max ms", "lost", "suppressed", "target"],
+            rows,
+            title=f"command -> state round trip, same run, {bridge['arms']} arms at "
+            f"{bridge['rate_hz']:.1f} Hz for {bridge['duration_s']:.1f} s each",
+        )
+    )
+    print(
+        format_table(
+            ["cpu bench %", "cpu bridge %", "cpu driver %", "driver ticks"],
+            [
+                [
+                    bridge["cpu_percent_bench"],
+                    bridge["cpu_percent_bridge"],
+                    bridge["cpu_percent_driver"],
+                    bridge["driver_ticks"],
+                ]
+            ],
+        )
+    )
