@@ -113,6 +113,8 @@ class DdsDriver:
         self._ticks = 0
         self._t0 = self._last = time.monotonic()
         self._last_on_command = False
+        # After a clock tick, the commanded arms whose new command it did not have.
+        self._awaited: list[_Arm] = []
         self._steps_done = 0
 
         # The ROS 2 default QoS profile (rclcpp's SystemDefaultsQoS on rmw_cyclonedds); XCDR1
@@ -212,10 +214,14 @@ class DdsDriver:
 
     # --- ticks (lock held) --------------------------------------------------------------------
 
+    def _commanded(self, now: float) -> list[_Arm]:
+        return [a for a in self._arms.values() if now - a.command_t <= self.command_timeout_s]
+
     def _complete(self, now: float) -> bool:
-        """Every arm commanded within the timeout has a new command."""
-        commanded = [a for a in self._arms.values() if now - a.command_t <= self.command_timeout_s]
-        return bool(commanded) and all(a.pending for a in commanded)
+        """Every arm commanded within the timeout has a new command; after a clock tick that
+        lacked some arms' commands, as soon as those have theirs."""
+        waiting = self._awaited or self._commanded(now)
+        return bool(waiting) and all(a.pending for a in waiting)
 
     def _next_deadline(self) -> float:
         now = time.monotonic()
@@ -228,6 +234,7 @@ class DdsDriver:
         return deadline
 
     def _tick(self, now: float, *, on_command: bool) -> None:
+        self._awaited = [] if on_command else [a for a in self._commanded(now) if not a.pending]
         for arm in self._arms.values():
             fresh = now - arm.command_t <= self.command_timeout_s
             if not fresh and not arm.watchdog_active:
@@ -295,8 +302,10 @@ class DdsDriver:
 
     def stats(self) -> dict[str, Any]:
         with self._lock:
+            elapsed = time.monotonic() - self._t0
             return {
                 "ticks": self._ticks,
+                "tick_rate_hz": self._ticks / elapsed if elapsed > 0 else 0.0,
                 "joint_names": self.wire_names,
                 "robots": {
                     a.robot: {

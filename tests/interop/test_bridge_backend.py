@@ -53,9 +53,10 @@ def test_commands_arrive_exactly_and_states_come_back(dds_cell):
     record = cell.stop_driver()
     for robot in ROBOTS:
         decoded = [c["data"] for c in record["commands"] if c["robot"] == robot]
-        # Everything replica sent, bit for bit, in order, none lost; then the zero of close().
+        # Everything replica sent, bit for bit, in order, none lost; after it at most the
+        # best-effort zero of close().
         assert decoded[: len(sent[robot])] == sent[robot]
-        assert decoded[len(sent[robot]) :] == [[0.0] * 6]
+        assert decoded[len(sent[robot]) :] in ([], [[0.0] * 6])
         assert record["robots"][robot]["commands_rejected"] == 0
     # The twin moved as commanded: ~0.4 and ~0.3 rad/s on wrist_3 for 1 s, the rest ~still.
     for i, robot in enumerate(ROBOTS):

@@ -53,3 +53,24 @@ def test_interop_script_parses_and_runs_the_marker():
     text = script.read_text()
     assert "-m interop" in text and "--locked" in text and "REPLICA_INTEROP_CACHE" in text
     assert (REPO / "interop" / "bridge" / "Cargo.lock").is_file()  # what --locked builds
+
+
+def test_bridge_round_trips_are_matched_by_values_from_both_ends():
+    from server.bench.zenoh import _match_round_trips
+
+    a, b, c = (0.1,) * 6, (0.2,) * 6, (0.3,) * 6
+    # Sent: a (warm-up), b, a again, c, b (lost on the way); the driver decoded a, b, a, c
+    # plus close()'s zero. b was superseded before a tick; c's state never arrived.
+    log = [("r", 1.0, a), ("r", 2.0, b), ("r", 3.0, a), ("r", 4.0, c), ("r", 5.0, b)]
+    decoded = [
+        {"robot": "r", "data": list(a), "applied_stamp": [10, 0]},
+        {"robot": "r", "data": list(b), "applied_stamp": None},
+        {"robot": "r", "data": list(a), "applied_stamp": [12, 500_000_000]},
+        {"robot": "r", "data": list(c), "applied_stamp": [13, 0]},
+        {"robot": "r", "data": [0.0] * 6, "applied_stamp": [14, 0]},
+    ]
+    arrivals = {"r": {10.0: 1.5, 12.5: 3.25, 14.0: 9.0}}
+    rt, counts = _match_round_trips(log, 1, decoded, arrivals)
+    assert rt == [0.25]  # only the measured, applied, arrived one: the second a
+    assert counts == {"matched": 4, "unmatched": 1, "states_lost": 1}
+    assert len(log) - counts["matched"] == 1  # the last b: a lost command
