@@ -11,9 +11,11 @@ reads the one config file docker/compose.yaml mounts, with the same command-line
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import random
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -28,6 +30,7 @@ BRIDGE_CACHE = Path(
     os.environ.get("REPLICA_INTEROP_CACHE", Path.home() / ".cache" / "replica" / "interop")
 )
 BRIDGE_BINARY = BRIDGE_CACHE / "target" / "release" / "replica-ros2dds-bridge"
+_PR_SET_PDEATHSIG = 1
 
 # Loopback only: no multicast, the local host as the one static peer (what rmw_cyclonedds does
 # for ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST), and the loopback interface for the data. The
@@ -87,6 +90,7 @@ class Child:
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,
+            preexec_fn=_die_with_parent,
         )
         threading.Thread(target=self._drain, daemon=True).start()
 
@@ -119,6 +123,12 @@ class Child:
         if self.proc.poll() is None:
             self.proc.kill()
             self.proc.wait(10)
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGTERM when the parent dies, even by SIGKILL (Linux)."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
 def start_bridge(

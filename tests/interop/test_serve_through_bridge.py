@@ -30,7 +30,9 @@ class Tap:
         self._lock = threading.Lock()
         self.commands: list[tuple[float, list[float]]] = []
         self.states: list[tuple[float, float, dict[str, float]]] = []
-        self.session = open_session(ZenohConfig(connect=(endpoint,)))
+        # A client: the router forwards to its clients what a peer (replica) publishes; two
+        # peers on one router without gossip scouting do not hear each other.
+        self.session = open_session(ZenohConfig(mode="client", connect=(endpoint,)))
         self._subs = [
             self.session.declare_subscriber(
                 f"{PREFIX}/right_arm/forward_velocity_controller/commands", self._on_command
@@ -59,6 +61,7 @@ def _fault_within(t: Teleop, seconds: float, what: str) -> dict:
     t0 = time.monotonic()
     s = _until(lambda: (st := t.state())["fault"] and st, 10, what)
     elapsed = time.monotonic() - t0
+    print(f"interop: {what}: {elapsed * 1e3:.0f} ms ({s['fault']})")
     assert elapsed < seconds + 0.05, f"{what}: {elapsed:.3f} s"  # + one HTTP poll
     assert s["engaged"] is False
     return s
@@ -105,7 +108,9 @@ def test_serve_through_the_bridge(dds_cell, tmp_path):
         cell.bridge.kill()
         _fault_within(t, 0.2, "fault after the bridge died")
         cell.start_bridge()
+        t_restart = time.monotonic()
         _reset_until_clear(t, 60)
+        print(f"interop: reset cleared {time.monotonic() - t_restart:.2f} s after the restart")
         _follower_reaches(t, LEFT["blue"], RIGHT["blue"])
 
         # replica falls silent (frozen while engaged and commanding): the driver stops the arms.
@@ -131,6 +136,7 @@ def test_serve_through_the_bridge(dds_cell, tmp_path):
     decoded = [c["data"] for c in record["commands"] if c["robot"] == "right_arm"]
     assert len(sent) > 100
     n = len(sent)
+    print(f"interop: {n} commands seen on Zenoh, {len(decoded)} decoded by the driver")
     assert any(decoded[i : i + n] == sent for i in range(len(decoded) - n + 1)), (
         f"{n} commands seen on Zenoh are not a run of the {len(decoded)} the driver decoded"
     )
@@ -144,12 +150,15 @@ def test_serve_through_the_bridge(dds_cell, tmp_path):
         ]
         assert len(events) == 1, (record["watchdog_events"], t_kill)
         delay = events[0]["stopped_t"] - events[0]["last_command_t"]
+        print(f"interop: {robot} zeroed {delay * 1e3:.1f} ms after replica's last command")
         assert 0.1 <= delay <= 0.1 + 0.005, delay
     # ... and the joint states the bridge carried show the arm at rest from 20 ms later.
     stopped = events[0]["stopped_t"]
     after = [v for ts, _, v in tap.states if stopped + 0.02 < ts < t_resume]
     assert after, "no joint states after the watchdog stop"
-    assert max(abs(x) for v in after for x in v.values()) < 1e-3
+    top = max(abs(x) for v in after for x in v.values())
+    print(f"interop: {len(after)} states from 20 ms after the stop, max |velocity| {top:.1e}")
+    assert top < 1e-3
     before = [v for ts, _, v in tap.states if t_kill - 0.3 < ts < t_kill]
     assert before
     assert np.isfinite([x for v in before for x in v.values()]).all()
