@@ -5,8 +5,9 @@
 #   1. sets up .venv (scripts/setup.sh --dev) plus the `interop` extra (cyclonedds);
 #   2. installs the bridge build's Debian packages (as root: clang, libclang-dev, cmake, g++);
 #   3. builds the bridge (interop/bridge: the ros2dds plugin linked into a Zenoh router) into
-#      ${REPLICA_INTEROP_CACHE:-~/.cache/replica/interop}, outside the checkout (~1 GB). The
-#      first build takes ~25 min on a busy 2-core machine; later runs reuse it (seconds);
+#      ${REPLICA_INTEROP_CACHE:-~/.cache/replica/interop}, outside the checkout (~1.1 GB). The
+#      first build took 56 min on a 2-core machine busy with other work (load 10-25; ~8 min
+#      were seen on a quieter one); later runs reuse it (~3 s);
 #   4. runs the suite. Extra arguments go to pytest, e.g. `bash scripts/interop.sh -k namespace`.
 # Needs a Rust toolchain >= 1.75 (cargo, e.g. from rustup): Debian bookworm's is 1.63.
 set -euo pipefail
@@ -40,7 +41,7 @@ mkdir -p "$cache"
 export REPLICA_INTEROP_CACHE="$cache"
 log="$cache/build.log"
 t0=$(date +%s)
-echo "interop.sh: building the bridge in $cache (first time: ~25 min; log: $log)"
+echo "interop.sh: building the bridge in $cache (first time: up to ~1 h on 2 cores; log: $log)"
 if ! CARGO_TARGET_DIR="$cache/target" cargo build --release --locked \
     --manifest-path interop/bridge/Cargo.toml >"$log" 2>&1; then
   tail -40 "$log" >&2

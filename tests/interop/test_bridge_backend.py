@@ -14,6 +14,9 @@ from sim.zenoh_session import UR_JOINT_NAMES, ZenohConfig
 pytestmark = pytest.mark.interop
 
 ROBOTS = ("left_arm", "right_arm")
+# These checks are about the bytes, not fault timing (test_serve_through_bridge has that): a
+# 100 ms stall of this busy machine would fault the arm, suppress commands and break the count.
+PATIENT_S = 2.0
 
 
 def _drive(backend: ZenohBackend, seconds: float, rate_hz: float = 500.0) -> dict[str, list]:
@@ -37,7 +40,7 @@ def test_commands_arrive_exactly_and_states_come_back(dds_cell):
     cell = dds_cell()
     cell.start_bridge()
     cell.start_driver()
-    backend = ZenohBackend(ROBOTS, ZenohConfig(connect=(cell.endpoint,)))
+    backend = ZenohBackend(ROBOTS, ZenohConfig(connect=(cell.endpoint,), state_timeout_s=PATIENT_S))
     try:
         assert backend.wait_for_states(30.0), backend.health()
         q0 = {r: backend.read_state(r).positions.copy() for r in ROBOTS}
@@ -80,7 +83,10 @@ def test_namespace_prefix_and_joint_names_in_any_order(dds_cell):
     names = [*UR_JOINT_NAMES, "gripper"]
     assert wire != names and sorted(wire) == sorted(names)
     plain = ZenohBackend(ROBOTS, ZenohConfig(connect=(cell.endpoint,)))
-    backend = ZenohBackend(ROBOTS, ZenohConfig(connect=(cell.endpoint,), namespace_prefix="cell1"))
+    backend = ZenohBackend(
+        ROBOTS,
+        ZenohConfig(connect=(cell.endpoint,), namespace_prefix="cell1", state_timeout_s=PATIENT_S),
+    )
     try:
         assert backend.health().robots[0].state_key == "cell1/left_arm/joint_states"
         assert backend.wait_for_states(30.0), backend.health()
