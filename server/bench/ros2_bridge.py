@@ -52,7 +52,7 @@ def bridge_binary() -> Path:
     if not found:
         raise ServerError(
             f"zenoh-bridge-ros2dds: {BRIDGE_BINARY} is not built; run `bash scripts/interop.sh` "
-            "once (it builds the bridge, ~10 min the first time)"
+            "once (it builds the bridge: up to ~1 h the first time on 2 cores)"
         )
     return Path(found)
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import os
 import signal
 import socket
@@ -260,8 +261,6 @@ def measure_via_bridge(
     driver.stop()
     if not record.is_file():
         raise ServerError(f"bench zenoh: the DDS driver wrote no record: {''.join(driver.lines)}")
-    import json
-
     decoded = json.loads(record.read_text())
     rt, counts = _match_round_trips(log, first_measured, decoded["commands"], arrivals)
     suppressed = sum(
