@@ -26,7 +26,7 @@ from server.services import (
     TeleopService,
     WorkspaceService,
 )
-from server.settings import Settings
+from server.settings import Settings, cell_of
 from server.store import Store
 
 log = logging.getLogger(__name__)
@@ -34,7 +34,12 @@ log = logging.getLogger(__name__)
 API_PREFIX = "/api/v1"
 # Owned by the capture work; included when present (an explicit list, not a scan).
 OPTIONAL_ROUTERS = ("server.routes.capture", "server.routes.cameras")
-ROUTERS = ("server.routes.workspaces", "server.routes.maps", "server.routes.teleop")
+ROUTERS = (
+    "server.routes.workspaces",
+    "server.routes.maps",
+    "server.routes.teleop",
+    "server.routes.cell",
+)
 
 
 def build_services(settings: Settings) -> Services:
@@ -42,7 +47,11 @@ def build_services(settings: Settings) -> Services:
     token, _ = resolve_token(settings)
     store = Store(settings.db_path)
     workspaces = WorkspaceService(store)
-    box_lo, box_hi = tuple(settings.control.workspace_lo_m), tuple(settings.control.workspace_hi_m)
+    # The types only (no MuJoCo): `replica serve` and the loop check the models.
+    cell = cell_of(settings, check=False)
+    # Maps are fitted over the primary's workspace box, and primary targets must lie in it.
+    box = cell.primary.box_or(settings.control.workspace_lo_m, settings.control.workspace_hi_m)
+    box_lo, box_hi = box.lo_m, box.hi_m
     maps = MapService(
         store,
         workspaces,
@@ -60,7 +69,7 @@ def build_services(settings: Settings) -> Services:
         workspaces,
         maps,
         TeleopConfig(
-            primary_robot=settings.primary_robot,
+            primary_robot=cell.primary.name,
             box_lo_m=box_lo,
             box_hi_m=box_hi,
             max_gradient=settings.control.max_gradient,
@@ -72,7 +81,7 @@ def build_services(settings: Settings) -> Services:
         workspaces=workspaces,
         maps=maps,
         teleop=teleop,
-        runtime=rt.Runtime(),
+        runtime=rt.Runtime(cell=cell),
         token=token,
     )
 

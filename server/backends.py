@@ -60,7 +60,7 @@ def build_backend(settings: Settings, cell: object) -> RobotBackend:
         from sim.zenoh_backend import ZenohBackend
 
         robots = tuple(arm.name for arm in cell.arms)  # type: ignore[attr-defined]
-        backend = ZenohBackend(robots, zenoh_config(settings.zenoh))
+        backend = ZenohBackend(robots, zenoh_config(settings.zenoh).for_cell(cell))
         # Give arms that are already up a moment to report, so the loop does not start with a
         # "no joint state yet" fault; arms that come later are picked up after a reset.
         backend.wait_for_states(STARTUP_WAIT_S)

@@ -1,5 +1,7 @@
-"""The demo setup loaded on first start: the paper's Experiment 1 cell (Table "Target
-positions in each environment", preset values), left arm primary, right arm follower."""
+"""The demo setup loaded on first start, from the cell: one workspace per arm seeded with the
+arm's keypoints (for the paper's cell, the paper's Experiment 1 table, preset values), and for
+each follower whose workspace and the primary's both have keypoints, a map from the primary's
+workspace to its own, assigned to it."""
 
 from __future__ import annotations
 
@@ -10,49 +12,50 @@ from server.errors import ServerError
 
 log = logging.getLogger(__name__)
 
-# keypoint -> position [m] in each arm's workspace frame (parallel to the world; the right
-# arm's sits 0.6 m along y, see sim.paper_cell), as in the paper's table.
-LEFT_KEYPOINTS = {
-    "red": (0.79, 0.48, 1.02),
-    "blue": (0.55, 0.16, 1.22),
-    "green": (0.45, 0.41, 1.26),
-    "yellow": (0.68, 0.24, 1.02),
-}
-RIGHT_KEYPOINTS = {
-    "red": (0.50, 0.20, 1.20),
-    "blue": (0.70, 0.20, 1.20),
-    "green": (0.70, 0.40, 1.20),
-    "yellow": (0.50, 0.40, 1.20),
-}
 DEMO_METHOD = "tadiff"
 _META_KEY = "demo_loaded"
 
 
+def workspace_name(arm: str) -> str:
+    """The demo's workspace of an arm: its name without an `_arm` suffix (`left_arm` ->
+    `left`)."""
+    return arm.removesuffix("_arm") or arm
+
+
 def load_demo(services: Any) -> bool:
-    """Create workspaces `left`/`right`, fit a TA-DIFF map and assign it to `right_arm`, once.
+    """Create one workspace per arm of the cell and a TA-DIFF map per follower, once.
 
     Runs only on a database that never had it (a `meta` flag), skips parts that exist and
-    logs (never raises) when the fit is impossible. Returns whether it ran.
+    logs (never raises) when a fit is impossible. Returns whether it ran.
     """
     store = services.store
     with store.read() as conn:
         if conn.execute("SELECT 1 FROM meta WHERE key = ?", (_META_KEY,)).fetchone():
             return False
+    cell = services.runtime.cell
     ws = services.workspaces
-    for name, robot, kps in (
-        ("left", "left_arm", LEFT_KEYPOINTS),
-        ("right", "right_arm", RIGHT_KEYPOINTS),
-    ):
+    for arm in cell.arms:
+        name = workspace_name(arm.name)
         if not ws.exists(name):
-            keypoints = [{"name": k, "position": p, "source": "manual"} for k, p in kps.items()]
-            ws.create(name, robot, "workspace", keypoints)
-    try:
-        existing = services.maps.list(primary="left", follower="right")
-        record = existing[0] if existing else services.maps.create("left", "right", DEMO_METHOD)
-        services.teleop.assign_map("right_arm", record.id)
-        log.info("demo: map %s (%s) left -> right drives right_arm", record.id, record.method)
-    except (ServerError, ImportError) as exc:
-        log.warning("demo: workspaces loaded but the demo map is not: %s", exc)
+            keypoints = [
+                {"name": k, "position": [float(v) for v in p], "source": "manual"}
+                for k, p in arm.keypoints.items()
+            ]
+            ws.create(name, arm.name, "workspace", keypoints)
+    primary = cell.primary
+    for arm in cell.followers:
+        if not primary.keypoints or not arm.keypoints:
+            continue
+        src, dst = workspace_name(primary.name), workspace_name(arm.name)
+        try:
+            existing = services.maps.list(primary=src, follower=dst)
+            record = existing[0] if existing else services.maps.create(src, dst, DEMO_METHOD)
+            services.teleop.assign_map(arm.name, record.id)
+            log.info(
+                "demo: map %s (%s) %s -> %s drives %s", record.id, record.method, src, dst, arm.name
+            )
+        except (ServerError, ImportError) as exc:
+            log.warning("demo: workspace %s loaded but its map is not: %s", dst, exc)
     with store.transaction() as conn:
         conn.execute("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)", (_META_KEY, "1"))
     return True

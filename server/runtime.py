@@ -50,12 +50,9 @@ def start_loop(settings: Settings, services: Any, runtime: Runtime) -> None:
         log.error(msg)
         runtime.problems.append(msg)
         return
-    if not hasattr(sim, "ControlLoop") or not hasattr(sim, "paper_cell"):
-        msg = "control loop not started: sim.ControlLoop / sim.paper_cell are not available yet"
-        log.error(msg)
-        runtime.problems.append(msg)
-        return
-    runtime.cell = sim.paper_cell()
+    from server.settings import cell_of
+
+    runtime.cell = cell_of(settings)
     runtime.backend = build_backend(settings, runtime.cell)
     try:
         runtime.loop = sim.ControlLoop(runtime.cell, runtime.backend, loop_config(settings))

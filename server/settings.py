@@ -19,6 +19,8 @@ from pydantic_settings import (
     TomlConfigSettingsSource,
 )
 
+from sim.config import DEFAULT_BOX_HI_M, DEFAULT_BOX_LO_M
+
 
 class LoopSettings(BaseModel):
     """Control loop and safety (see sim/); env: `REPLICA_CONTROL__RATE_HZ=250`."""
@@ -34,10 +36,12 @@ class LoopSettings(BaseModel):
         50.0, gt=0, description="Map admission: largest allowed max gradient over the box."
     )
     workspace_lo_m: tuple[float, float, float] = Field(
-        (0.2, -0.2, 0.85), description="Lower corner of every workspace box [m], workspace frame."
+        DEFAULT_BOX_LO_M,
+        description="Lower corner of the workspace box of arms whose cell entry names none [m].",
     )
     workspace_hi_m: tuple[float, float, float] = Field(
-        (1.0, 0.8, 1.45), description="Upper corner of every workspace box [m], workspace frame."
+        DEFAULT_BOX_HI_M,
+        description="Upper corner of the workspace box of arms whose cell entry names none [m].",
     )
 
 
@@ -76,6 +80,11 @@ class Settings(BaseSettings):
     config: Path | None = Field(None, description="TOML settings file.")
     ui: bool = Field(True, description="Start the Viser operator UI.")
     loop: bool = Field(True, description="Start the control loop with the robot backend.")
+    cell: Path | dict[str, Any] | None = Field(
+        None,
+        description="Cell file (TOML: arms, models, poses, namespaces, boxes), or a [cell] "
+        "table in the --config file; none: the paper's two-arm cell.",
+    )
     backend: Literal["mujoco", "zenoh"] = Field("mujoco", description="Robot backend.")
     api_token: str | None = Field(
         None, description="Bearer token for /api/v1; generated and stored when unset."
@@ -84,9 +93,6 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(1 << 20, gt=0, description="Largest accepted request body.")
     demo: bool = Field(True, description="Preload the paper's Experiment 1 cell on first start.")
     default_method: str = Field("auto", description="Method used when a fit names none.")
-    primary_robot: str = Field(
-        "left_arm", description="Robot the operator drives when no cell names one (--no-loop)."
-    )
     fit_workers: int = Field(1, ge=1, le=16, description="Map fits that may run at once.")
     fit_in_process: bool = Field(
         True, description="Fit maps in worker processes, keeping the API and loop responsive."
@@ -133,6 +139,19 @@ def _config_path(init_settings: PydanticBaseSettingsSource) -> Path | None:
     explicit = init_settings().get("config")
     raw = explicit if explicit is not None else os.environ.get("REPLICA_CONFIG")
     return Path(raw) if raw else None
+
+
+def cell_of(settings: Settings, *, check: bool = True) -> Any:
+    """The `sim.CellConfig` the settings name (checked against its models in MuJoCo when
+    `check`); raises `sim.CellFileError` (a ReplicaError: `replica serve` exits 2)."""
+    from sim.cell_file import cell_from_table, check_cell, load_cell
+
+    if isinstance(settings.cell, dict):
+        cell = cell_from_table(settings.cell, "[cell] table of the settings")
+        if check:
+            check_cell(cell, "[cell] table of the settings")
+        return cell
+    return load_cell(settings.cell, check=check)
 
 
 def load_settings(**overrides: Any) -> Settings:

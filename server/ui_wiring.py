@@ -205,30 +205,34 @@ def _snapshot_of_state(state: Any) -> _SnapshotView:
     )
 
 
-def ui_config(settings: Settings) -> Any:
-    """`web.UIConfig` from the settings (the UI binds where the REST API does)."""
+def ui_config(settings: Settings, cell: Any = None) -> Any:
+    """`web.UIConfig` from the settings (the UI binds where the REST API does) and the cell
+    (the gizmo moves in the primary's box)."""
     from web import UIConfig
 
+    control = settings.control
+    box = (
+        None
+        if cell is None
+        else cell.primary.box_or(control.workspace_lo_m, control.workspace_hi_m)
+    )
     return UIConfig(
         host=settings.host,
         port=settings.ui_port,
-        workspace_lo_m=tuple(settings.control.workspace_lo_m),
-        workspace_hi_m=tuple(settings.control.workspace_hi_m),
+        workspace_lo_m=tuple(control.workspace_lo_m) if box is None else box.lo_m,
+        workspace_hi_m=tuple(control.workspace_hi_m) if box is None else box.hi_m,
         gradient_cap=max(settings.control.max_gradient, 1.5),
     )
 
 
 def start_ui(settings: Settings, services: Any) -> Any:
     """Start the operator UI on `settings.ui_port`; returns it (`.url`, `.stop()`)."""
+    from server.settings import cell_of
     from web import OperatorUI
 
-    cell = services.runtime.cell
-    if cell is None:
-        import sim
-
-        cell = sim.paper_cell()
+    cell = services.runtime.cell if services.runtime.cell is not None else cell_of(settings)
     ui = OperatorUI(
-        ui_config(settings), cell, TeleopAdapter(services), MapAdapter(services)
+        ui_config(settings, cell), cell, TeleopAdapter(services), MapAdapter(services)
     ).start()
     log.info("operator UI on %s", ui.url)
     return ui

@@ -13,7 +13,8 @@ from sim.backend import JointState, RobotBackend
 from sim.errors import AdmissionError, BackendError, SimError, TargetError
 
 if TYPE_CHECKING:
-    from sim.config import ArmConfig, CellConfig, paper_cell
+    from sim.cell_file import CellFileError
+    from sim.config import ArmConfig, Box, CellConfig, load_cell, paper_cell
     from sim.loop import ControlLoop
     from sim.loop_config import LoopConfig
     from sim.mujoco_backend import MujocoBackend
@@ -26,6 +27,9 @@ _LAZY: dict[str, str] = {
     "ArmConfig": "sim.config",
     "CellConfig": "sim.config",
     "paper_cell": "sim.config",
+    "load_cell": "sim.config",
+    "Box": "sim.config",
+    "CellFileError": "sim.cell_file",
     "ControlLoop": "sim.loop",
     "LoopConfig": "sim.loop_config",
     "MujocoBackend": "sim.mujoco_backend",
@@ -53,7 +57,9 @@ __all__ = [
     "AdmissionError",
     "ArmConfig",
     "BackendError",
+    "Box",
     "CellConfig",
+    "CellFileError",
     "ControlLoop",
     "JointState",
     "LoopConfig",
@@ -69,5 +75,6 @@ __all__ = [
     "ZenohConfig",
     "build_model",
     "build_spec",
+    "load_cell",
     "paper_cell",
 ]

@@ -172,12 +172,16 @@ class ControlLoop:
             max_joint_speed_rps=cfg.max_joint_speed_rps * cfg.hard_joint_speed_factor,
             model=ik_model,
         )
-        lo = np.array(cfg.workspace_lo_m)
-        hi = np.array(cfg.workspace_hi_m)
         self._arms: dict[str, _Arm] = {}
+        # Maps are admitted over the primary's box (their domain); each arm clamps to its own.
+        self._box = cell.primary.box_or(cfg.workspace_lo_m, cfg.workspace_hi_m)
         for arm in cell.arms:
+            box = arm.box_or(cfg.workspace_lo_m, cfg.workspace_hi_m)
+            lo, hi = np.array(box.lo_m), np.array(box.hi_m)
+            reach = cfg.reach_m if arm.reach_m is None else min(cfg.reach_m, arm.reach_m)
             T_ws_base = arm.T_workspace_base
-            shoulder = transform_point(T_ws_base, np.array([0.0, 0.0, SHOULDER_HEIGHT_M]))
+            height = arm.shoulder_m or SHOULDER_HEIGHT_M
+            shoulder = transform_point(T_ws_base, np.array([0.0, 0.0, height]))
             self._arms[arm.name] = _Arm(
                 name=arm.name,
                 role=arm.role,
@@ -185,7 +189,7 @@ class ControlLoop:
                 T_ws_world=np.linalg.inv(arm.T_world_workspace),
                 q_world_ws=mat_to_wxyz(arm.T_world_workspace[:3, :3]),
                 q_ws_world=quat_conj_wxyz(mat_to_wxyz(arm.T_world_workspace[:3, :3])),
-                workspace=Workspace(lo=lo, hi=hi, shoulder=shoulder, reach_m=cfg.reach_m),
+                workspace=Workspace(lo=lo, hi=hi, shoulder=shoulder, reach_m=reach),
             )
         self._primary = cell.primary.name
         self._limiter = SpeedLimiter(
@@ -375,7 +379,7 @@ class ControlLoop:
 
         cfg = self.config
         try:
-            q = quality(map, cfg.workspace_lo_m, cfg.workspace_hi_m, spacing=cfg.quality_spacing_m)
+            q = quality(map, self._box.lo_m, self._box.hi_m, spacing=cfg.quality_spacing_m)
         except MappingError as exc:
             raise AdmissionError(f"map for {robot}: quality check failed: {exc}") from exc
         if q.min_det <= 0 or getattr(q, "folds", False):

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
+from sim.config import DEFAULT_BOX_HI_M, DEFAULT_BOX_LO_M
 from sim.errors import SimError
 
 
@@ -24,8 +25,8 @@ class LoopConfig:
     watchdog_timeout_s: float = 0.2
     blend_s: float = 1.0
     max_gradient: float = 50.0
-    workspace_lo_m: tuple[float, float, float] = (0.2, -0.2, 0.85)
-    workspace_hi_m: tuple[float, float, float] = (1.0, 0.8, 1.45)
+    workspace_lo_m: tuple[float, float, float] = DEFAULT_BOX_LO_M
+    workspace_hi_m: tuple[float, float, float] = DEFAULT_BOX_HI_M
     # --- beyond LoopSettings ---
     stop_decel_s: float = 0.25
     """Watchdog / disengage: time to ramp the last command down to zero [s]."""

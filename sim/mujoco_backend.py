@@ -8,6 +8,7 @@ thread can step while others read state or send commands.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 
@@ -44,10 +45,11 @@ class MujocoBackend:
                 self._qadr[arm.name] = np.array([self.model.joint(n).qposadr[0] for n in names])
                 self._dadr[arm.name] = np.array([self.model.joint(n).dofadr[0] for n in names])
                 self._act[arm.name] = np.array([self.model.actuator(n).id for n in names])
-                self._grip_act[arm.name] = self.model.actuator(f"{arm.name}/gripper").id
-                self._grip_q[arm.name] = self.model.joint(
-                    f"{arm.name}/gripper/finger_joint"
-                ).qposadr[0]
+                if arm.gripper != "none":
+                    self._grip_act[arm.name] = self.model.actuator(f"{arm.name}/gripper").id
+                    self._grip_q[arm.name] = self.model.joint(
+                        f"{arm.name}/gripper/finger_joint"
+                    ).qposadr[0]
             except KeyError as exc:
                 raise BackendError(
                     f"mujoco backend: the model lacks {exc} of arm {arm.name}"
@@ -72,7 +74,8 @@ class MujocoBackend:
                 raise BackendError("mujoco backend: closed")
             q = self.data.qpos[self._qadr[robot]].copy()
             qd = self.data.qvel[self._dadr[robot]].copy()
-            grip = float(self.data.qpos[self._grip_q[robot]]) / GRIPPER_CLOSED_RAD
+            gq = self._grip_q.get(robot)
+            grip = math.nan if gq is None else float(self.data.qpos[gq]) / GRIPPER_CLOSED_RAD
             seq = self._seq
         return JointState(
             robot=robot,
@@ -81,7 +84,7 @@ class MujocoBackend:
             velocities=qd,
             stamp_s=time.monotonic(),
             seq=seq,
-            gripper=min(1.0, max(0.0, grip)),
+            gripper=grip if math.isnan(grip) else min(1.0, max(0.0, grip)),
         )
 
     def send_joint_velocities(self, robot: str, velocities: np.ndarray) -> None:
@@ -121,7 +124,9 @@ class MujocoBackend:
                 raise BackendError("mujoco backend: closed")
             for robot, act in self._act.items():
                 self.data.ctrl[act] = self._cmd[robot]
-                self.data.ctrl[self._grip_act[robot]] = self._grip_cmd[robot] * GRIPPER_CLOSED_RAD
+                if robot in self._grip_act:
+                    grip_ctrl = self._grip_cmd[robot] * GRIPPER_CLOSED_RAD
+                    self.data.ctrl[self._grip_act[robot]] = grip_ctrl
             for _ in range(n):
                 mujoco.mj_step(self.model, self.data)
             self._seq += 1
@@ -153,7 +158,9 @@ class MujocoBackend:
         self._check_robot(robot)
         q = np.asarray(positions, dtype=float)
         if q.shape != (len(self._qadr[robot]),) or not np.all(np.isfinite(q)):
-            raise BackendError(f"positions: robot {robot} takes finite (6,), got {q.shape}")
+            raise BackendError(
+                f"positions: robot {robot} takes finite ({len(self._qadr[robot])},), got {q.shape}"
+            )
         with self._lock:
             self.data.qpos[self._qadr[robot]] = q
             self.data.qvel[self._dadr[robot]] = 0.0

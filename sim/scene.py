@@ -26,7 +26,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from sim.config import TABLE_TOP_Z_M, CellConfig
+from sim.config import TABLE_TOP_Z_M, ArmConfig, CellConfig
 from sim.errors import SimError
 
 TIMESTEP_S = 0.002
@@ -98,15 +98,81 @@ def _urdf_spec(path: Path) -> tuple[mujoco.MjSpec, list[tuple[str, str, float]]]
     return mujoco.MjSpec.from_string(ET.tostring(root, encoding="unicode")), mimics
 
 
-@lru_cache(maxsize=4)
+@lru_cache(maxsize=8)
 def _urdf_xml(name: str) -> tuple[str, tuple[tuple[str, str, float], ...]]:
     spec, mimics = _urdf_spec(_airo_urdf(name))
     return spec.to_xml(), tuple(mimics)
 
 
+@lru_cache(maxsize=16)
+def _file_xml(path: str, mtime_ns: int) -> tuple[str, tuple[tuple[str, str, float], ...]]:
+    """A user's URDF or MJCF as MJCF text (keyed on the file's mtime, so edits are seen)."""
+    p = Path(path)
+    if p.suffix.lower() == ".urdf":
+        spec, mimics = _urdf_spec(p)
+        return spec.to_xml(), tuple(mimics)
+    try:
+        spec = mujoco.MjSpec.from_file(str(p))
+        spec.compile()  # resolves mesh paths while the file's own folder is known
+    except ValueError as exc:
+        raise SimError(f"model: MuJoCo cannot load {path}: {exc}") from None
+    for mesh in spec.meshes:
+        if mesh.file and not os.path.isabs(mesh.file):
+            mesh.file = os.path.normpath(p.parent / (spec.meshdir or "") / mesh.file)
+    spec.meshdir = ""
+    return spec.to_xml(), ()
+
+
 def _load(name: str) -> tuple[mujoco.MjSpec, tuple[tuple[str, str, float], ...]]:
     xml, mimics = _urdf_xml(name)
     return mujoco.MjSpec.from_string(xml), mimics
+
+
+def _arm_spec(arm: ArmConfig) -> tuple[mujoco.MjSpec, str, str]:
+    """The arm's own spec, its root body and the body its tool (gripper or tcp) sits on."""
+    if arm.model_path is None:
+        spec, _ = _load(arm.model)
+        return spec, "base_link", "tool0"
+    path = Path(arm.model_path)
+    try:
+        xml, _ = _file_xml(str(path.resolve()), path.stat().st_mtime_ns)
+        spec = mujoco.MjSpec.from_string(xml)
+    except ValueError as exc:
+        raise SimError(f"model: MuJoCo cannot load {path}: {exc}") from None
+    roots = [b for b in spec.worldbody.bodies]
+    if len(roots) != 1:
+        raise SimError(f"model: {path} must have one root body under the world, has {len(roots)}")
+    if spec.body(str(arm.tcp_frame)) is None:
+        bodies = [b.name for b in spec.worldbody.find_all(mujoco.mjtObj.mjOBJ_BODY)]
+        raise SimError(f"tcp_frame: {arm.tcp_frame!r} is not a body of {path} (bodies: {bodies})")
+    return spec, roots[0].name, str(arm.tcp_frame)
+
+
+def tcp_offset_m(arm: ArmConfig) -> float:
+    """Distance of the tcp in front of the tool body along its z [m]."""
+    return TCP_OFFSET_M if arm.gripper == "robotiq_2f_85" else 0.0
+
+
+def arm_joint_limits(arm: ArmConfig) -> dict[str, tuple[float, float]]:
+    """joint name -> (lower, upper) [rad] of the arm's model (+-inf when unlimited); raises
+    SimError naming the joints the model does not have."""
+    spec, _, _ = _arm_spec(arm)
+    model = spec.compile()
+    known = [model.joint(i).name for i in range(model.njnt)]
+    missing = [j for j in arm.joint_names if j not in known]
+    if missing:
+        label = arm.model if arm.model_path is None else str(arm.model_path)
+        raise SimError(
+            f"joint_names: {missing} are not joints of the model {label} (its joints: {known})"
+        )
+    out = {}
+    for j in arm.joint_names:
+        jnt = model.joint(j)
+        if model.jnt_limited[jnt.id]:
+            out[j] = (float(model.jnt_range[jnt.id][0]), float(model.jnt_range[jnt.id][1]))
+        else:
+            out[j] = (-np.inf, np.inf)
+    return out
 
 
 def _mat_to_quat(R: np.ndarray) -> np.ndarray:
@@ -127,36 +193,43 @@ def _look_at_quat(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.nda
     return _mat_to_quat(np.column_stack([right, upv, back]))
 
 
-def _style_robot_geoms(body: mujoco.MjsBody) -> None:
+def _style_robot_geoms(body: mujoco.MjsBody, contacts: str) -> None:
     for geom in body.find_all(mujoco.mjtObj.mjOBJ_GEOM):
         if geom.contype or geom.conaffinity:
-            geom.contype, geom.conaffinity = _ROBOT_CONTYPE, _ROBOT_CONAFFINITY
+            if contacts == "arms":
+                # The cell check: every robot geom touches every other (filtered by arm later).
+                geom.contype, geom.conaffinity = 2, 2
+            else:
+                geom.contype, geom.conaffinity = _ROBOT_CONTYPE, _ROBOT_CONAFFINITY
             geom.group = 3  # collision geoms hidden by default in viewers
 
 
-def _add_arm(spec: mujoco.MjSpec, cell: CellConfig, index: int) -> None:
+def _add_arm(spec: mujoco.MjSpec, cell: CellConfig, index: int, contacts: str) -> None:
     arm = cell.arms[index]
-    ur, _ = _load("ur5e")
-    gripper, mimics = _load("robotiq_2f_85")
-    # The 2F-85's base (approach axis z) goes onto the UR's tool0 (z out of the flange).
-    tool0 = ur.body("tool0")
-    grip_frame = tool0.add_frame()
-    grip_base = grip_frame.attach_body(gripper.body("base_link"), "gripper/", "")
-    grip_base.add_site(
-        name="tcp", pos=[0.0, 0.0, TCP_OFFSET_M], size=[0.006, 0, 0], group=2, rgba=[1, 0.5, 0, 0.6]
-    )
+    ur, root_name, tool_name = _arm_spec(arm)
+    tool0 = ur.body(tool_name)
+    mimics: tuple[tuple[str, str, float], ...] = ()
+    site = {"size": [0.006, 0, 0], "group": 2, "rgba": [1, 0.5, 0, 0.6]}
+    if arm.gripper == "robotiq_2f_85":
+        gripper, mimics = _load("robotiq_2f_85")
+        # The 2F-85's base (approach axis z) goes onto the UR's tool0 (z out of the flange).
+        grip_frame = tool0.add_frame()
+        grip_base = grip_frame.attach_body(gripper.body("base_link"), "gripper/", "")
+        grip_base.add_site(name="tcp", pos=[0.0, 0.0, TCP_OFFSET_M], **site)
+    else:
+        tool0.add_site(name="tcp", pos=[0.0, 0.0, 0.0], **site)
     frame = spec.worldbody.add_frame(
         pos=arm.T_world_base[:3, 3], quat=_mat_to_quat(arm.T_world_base[:3, :3])
     )
-    root = frame.attach_body(ur.body("base_link"), f"{arm.name}/", "")
-    _style_robot_geoms(root)
+    root = frame.attach_body(ur.body(root_name), f"{arm.name}/", "")
+    _style_robot_geoms(root, contacts)
     for body in root.find_all(mujoco.mjtObj.mjOBJ_BODY):
         body.gravcomp = 1.0
     prefix = f"{arm.name}/"
     for jname in arm.joint_names:
         joint = spec.joint(prefix + jname)
         if joint is None:
-            raise SimError(f"arm {arm.name}: joint {jname!r} not in the UR5e model")
+            raise SimError(f"arm {arm.name}: joint_names: {jname!r} is not in its model")
         joint.armature = ARM_ARMATURE
         act = spec.add_actuator(
             name=prefix + jname, target=prefix + jname, trntype=mujoco.mjtTrn.mjTRN_JOINT
@@ -164,6 +237,14 @@ def _add_arm(spec: mujoco.MjSpec, cell: CellConfig, index: int) -> None:
         act.set_to_velocity(kv=ARM_KV.get(jname, 40.0))
         act.ctrlrange = [-np.pi, np.pi]
         act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+    if arm.gripper == "robotiq_2f_85":
+        _add_gripper_parts(spec, prefix, mimics)
+    _add_markers(spec, arm)
+
+
+def _add_gripper_parts(
+    spec: mujoco.MjSpec, prefix: str, mimics: tuple[tuple[str, str, float], ...]
+) -> None:
     gprefix = prefix + "gripper/"
     for jname in ("finger_joint", *(m[0] for m in mimics)):
         spec.joint(gprefix + jname).damping = [0.05, 0.0, 0.0]
@@ -181,6 +262,9 @@ def _add_arm(spec: mujoco.MjSpec, cell: CellConfig, index: int) -> None:
     act.ctrlrange = [0.0, GRIPPER_CLOSED_RAD]
     act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
 
+
+def _add_markers(spec: mujoco.MjSpec, arm: ArmConfig) -> None:
+    prefix = f"{arm.name}/"
     # Target blocks (visual markers: no contact, so the gripper can reach their centres).
     for key, p_ws in arm.keypoints.items():
         p_world = arm.T_world_workspace[:3, :3] @ p_ws + arm.T_world_workspace[:3, 3]
@@ -221,8 +305,11 @@ def _add_arm(spec: mujoco.MjSpec, cell: CellConfig, index: int) -> None:
     )
 
 
-def build_spec(cell: CellConfig) -> mujoco.MjSpec:
-    """The editable spec of the cell's twin (compile it with `build_model`)."""
+def build_spec(cell: CellConfig, *, contacts: str = "table") -> mujoco.MjSpec:
+    """The editable spec of the cell's twin (compile it with `build_model`).
+
+    contacts: "table" (robots touch the table only: the twin) or "arms" (robot geoms touch
+    each other too: the cell file's collision check)."""
     spec = mujoco.MjSpec()
     spec.modelname = "replica_cell"
     spec.option.timestep = TIMESTEP_S
@@ -282,7 +369,7 @@ def build_spec(cell: CellConfig) -> mujoco.MjSpec:
         conaffinity=_ENV_CONAFFINITY,
     )
     for i in range(len(cell.arms)):
-        _add_arm(spec, cell, i)
+        _add_arm(spec, cell, i, contacts)
     centre = np.append((lo + hi) / 2, TABLE_TOP_Z_M + 0.25)
     eye = centre + np.array([2.0, 0.0, 1.2])
     world.add_camera(

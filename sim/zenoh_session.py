@@ -68,6 +68,17 @@ class ZenohConfig:
     def namespace(self, robot: str) -> str:
         return self.namespaces.get(robot, robot)
 
+    def for_cell(self, cell: Any) -> ZenohConfig:
+        """This config with each arm's namespace and joint names taken from the cell (a
+        `sim.CellConfig`, where arm facts live); names given here explicitly still win."""
+        from dataclasses import replace
+
+        namespaces = {a.name: a.namespace for a in cell.arms}
+        namespaces.update(self.namespaces)
+        joints = {a.name: tuple(a.joint_names) for a in cell.arms}
+        joints.update(self.joint_names)
+        return replace(self, namespaces=namespaces, joint_names=joints)
+
     def joints(self, robot: str) -> tuple[str, ...]:
         return tuple(self.joint_names.get(robot, UR_JOINT_NAMES))
 

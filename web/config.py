@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from sim.config import DEFAULT_BOX_HI_M, DEFAULT_BOX_LO_M
 from web.errors import UIConfigError
 
 
@@ -36,8 +37,8 @@ class UIConfig:
     port: int = 8080
     pose_rate_hz: float = 30.0
     status_rate_hz: float = 5.0
-    workspace_lo_m: tuple[float, float, float] = (0.2, -0.2, 0.85)
-    workspace_hi_m: tuple[float, float, float] = (1.0, 0.8, 1.45)
+    workspace_lo_m: tuple[float, float, float] = DEFAULT_BOX_LO_M
+    workspace_hi_m: tuple[float, float, float] = DEFAULT_BOX_HI_M
     lattice_spacing_m: float = 0.1
     lattice_subdivisions: int = 4
     gradient_cap: float = 50.0

@@ -1,8 +1,9 @@
 """`replica robot-sim`: simulated UR arms behind Zenoh, the robot side of `--backend zenoh`.
 
-    replica robot-sim --zenoh-listen tcp/127.0.0.1:7447 --robots left_arm,right_arm
+    replica robot-sim --zenoh-listen tcp/127.0.0.1:7447 --cell sim/cells/three_arms.toml
 
-Runs a MuJoCo twin of the paper's cell, subscribes to each arm's
+Runs a MuJoCo twin of the cell (`--cell FILE`; default the paper's; all its arms unless
+`--robots` names some), with each arm under its cell namespace, subscribes to each arm's
 `<ns>/forward_velocity_controller/commands`, publishes `<ns>/joint_states` at `--rate-hz`,
 and stops an arm whose commands stop for `--command-timeout-s`. Prints one `robot-sim: ready`
 line when it serves, and its counters as one JSON line when it stops (SIGINT / SIGTERM).
@@ -22,7 +23,8 @@ from typing import Any
 
 def configure(parser: argparse.ArgumentParser) -> None:
     add = parser.add_argument
-    add("--robots", default="left_arm,right_arm", help="comma-separated arms to serve")
+    add("--cell", type=Path, metavar="FILE", help="cell file (TOML; default: the paper's cell)")
+    add("--robots", default=None, help="comma-separated arms to serve (default: every arm)")
     add("--zenoh-listen", action="append", metavar="EP", help="Zenoh endpoint to listen on")
     add("--zenoh-connect", action="append", metavar="EP", help="Zenoh endpoint to connect to")
     add("--zenoh-mode", choices=["peer", "client"], default="peer", help="Zenoh session mode")
@@ -43,13 +45,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add("--duration", type=float, default=None, help="stop after this many seconds")
 
 
-def config_from_args(args: argparse.Namespace) -> Any:
+def config_from_args(args: argparse.Namespace, cell: Any = None) -> Any:
     from server.errors import SettingsError
     from sim.errors import BackendError
     from sim.robot_sim import RobotSimConfig
     from sim.zenoh_session import ZenohConfig, session_config
 
-    robots = tuple(r.strip() for r in str(args.robots).split(",") if r.strip())
+    if args.robots is None:
+        robots = tuple(cell.names) if cell is not None else ("left_arm", "right_arm")
+    else:
+        robots = tuple(r.strip() for r in str(args.robots).split(",") if r.strip())
     try:
         zc = ZenohConfig(
             mode=args.zenoh_mode,
@@ -59,6 +64,8 @@ def config_from_args(args: argparse.Namespace) -> Any:
             namespace_prefix=args.namespace_prefix,
         )
         session_config(zc)  # bad endpoints or modes fail here, before the twin is built
+        if cell is not None:
+            zc = zc.for_cell(cell)
         return RobotSimConfig(
             robots,
             zc,
@@ -71,12 +78,12 @@ def config_from_args(args: argparse.Namespace) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sim.config import paper_cell
+    from sim.cell_file import load_cell
     from sim.mujoco_backend import MujocoBackend
     from sim.robot_sim import RobotSim
 
-    config = config_from_args(args)
-    cell = paper_cell()
+    cell = load_cell(getattr(args, "cell", None))
+    config = config_from_args(args, cell)
     unknown = [r for r in config.robots if r not in cell.names]
     if unknown:
         from server.errors import SettingsError

@@ -25,6 +25,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add("--ui-port", type=int, help="operator UI port (default 8080)")
     add("--data-dir", type=Path, help="database and token folder (default ./data)")
     add("--config", type=Path, help="TOML settings file")
+    add("--cell", type=Path, metavar="FILE", help="cell file (TOML; default: the paper's cell)")
     add("--no-ui", action="store_true", help="do not start the operator UI")
     add("--no-loop", action="store_true", help="do not start the control loop and backend")
     add("--no-demo", action="store_true", help="do not preload the demo cell on first start")
@@ -47,6 +48,7 @@ def settings_from_args(args: argparse.Namespace) -> Any:
         "ui_port": args.ui_port,
         "data_dir": args.data_dir,
         "config": args.config,
+        "cell": getattr(args, "cell", None),
         "backend": args.backend,
         "log_level": args.log_level,
         "ui": False if args.no_ui else None,
@@ -90,8 +92,10 @@ def run(args: argparse.Namespace) -> int:
 
     from server.app import create_app
     from server.auth import resolve_token, token_path
+    from server.settings import cell_of
 
     settings = settings_from_args(args)
+    cell_of(settings)  # a bad cell file stops here, before anything starts (exit 2)
     logging.basicConfig(
         level=settings.log_level.upper(),
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",

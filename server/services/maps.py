@@ -25,6 +25,7 @@ from server.records import Evaluation, MapRecord, Workspace
 from server.services.workspaces import WorkspaceService
 from server.store import Store
 from server.validation import check_name
+from sim.config import DEFAULT_BOX_HI_M, DEFAULT_BOX_LO_M
 
 log = logging.getLogger(__name__)
 
@@ -40,8 +41,8 @@ class MapServiceConfig:
     fit_in_process: fit in worker processes (server.fit_pool), not in the API's process."""
 
     default_method: str = "auto"
-    box_lo_m: tuple[float, float, float] = (0.2, -0.2, 0.85)
-    box_hi_m: tuple[float, float, float] = (1.0, 0.8, 1.45)
+    box_lo_m: tuple[float, float, float] = DEFAULT_BOX_LO_M
+    box_hi_m: tuple[float, float, float] = DEFAULT_BOX_HI_M
     quality_spacing_m: float = 0.02
     fit_workers: int = 1
     fit_in_process: bool = True

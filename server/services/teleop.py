@@ -26,6 +26,7 @@ from server.services.maps import MapService
 from server.services.workspaces import WorkspaceService
 from server.store import Store
 from server.validation import check_name, check_position, check_wxyz
+from sim.config import DEFAULT_BOX_HI_M, DEFAULT_BOX_LO_M
 
 log = logging.getLogger(__name__)
 IDENTITY_WXYZ = (1.0, 0.0, 0.0, 0.0)
@@ -38,8 +39,8 @@ class TeleopConfig:
     max_gradient: admission limit on a map's largest Jacobian norm over the box."""
 
     primary_robot: str = "left_arm"
-    box_lo_m: tuple[float, float, float] = (0.2, -0.2, 0.85)
-    box_hi_m: tuple[float, float, float] = (1.0, 0.8, 1.45)
+    box_lo_m: tuple[float, float, float] = DEFAULT_BOX_LO_M
+    box_hi_m: tuple[float, float, float] = DEFAULT_BOX_HI_M
     max_gradient: float = 50.0
 
 
