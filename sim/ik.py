@@ -10,9 +10,19 @@ velocity `(v, w)` enters by shifting the task's target by `(v, w) / kp`, so that
 The QP is mink's, assembled faster: mink's frame and damping tasks give the weighted
 residuals, `H = W^T W + damping I`, `c = -W^T e` exactly as `mink.build_ik` forms them, and
 mink's configuration and velocity limits (both bounds on each joint's displacement, for the
-hinge joints of an arm) go to daqp as simple bounds instead of 4 nv inequality rows through
-qpsolvers. That takes ~60 % off the solve; `reference=True` solves with `mink.solve_ik`
-itself, and the tests hold the two to the same answer.
+hinge joints of an arm) are simple bounds instead of 4 nv inequality rows through qpsolvers.
+`reference=True` solves with `mink.solve_ik` itself, and the tests hold the two to the same
+answer.
+
+Arms share no joints, so the QP is block diagonal: one 6 x 6 problem per arm, solved exactly
+on its own (a tcp task's residual is zero outside its arm's columns, damping is diagonal,
+bounds are per joint). All arms' unconstrained optima come from one batched `np.linalg.solve`;
+only an arm whose optimum breaks a bound goes to daqp. The cost per arm no longer grows with the
+cell (a single QP over 6 N joints did: (6 N)^2 Hessian updates per task).
+
+The IK model is the twin without geoms, cameras, lights, gripper joints or actuators, its
+jointless bodies fused (`fusestatic`): forward kinematics of 1 + 7 arms ~3x faster than on the
+full twin, the same tcp poses.
 """
 
 from __future__ import annotations
@@ -47,9 +57,14 @@ def build_ik_model(cell: CellConfig) -> mujoco.MjModel:
         for joint in list(spec.joints):
             if joint.name.startswith(f"{arm.name}/") and joint.name not in keep:
                 spec.delete(joint)
-    for geom in spec.geoms:
-        if geom.type == mujoco.mjtGeom.mjGEOM_MESH:
-            geom.contype = geom.conaffinity = 0
+    # Only the tcp sites and the arm joints matter to the IK: every geom, camera and light
+    # would cost forward kinematics each tick.
+    for kind in (spec.geoms, spec.cameras, spec.lights):
+        for item in list(kind):
+            spec.delete(item)
+    for mesh in list(spec.meshes):
+        spec.delete(mesh)
+    spec.compiler.fusestatic = True
     try:
         return spec.compile()
     except ValueError as exc:
@@ -117,8 +132,20 @@ class IkSolver:
             mink.VelocityLimit(self.model, velocities),
         ]
         self._jacp = np.zeros((3, self.model.nv))
+        self._jacr = np.zeros((3, self.model.nv))
+        try:
+            from mink.lie import _lie_ops_c as native
+        except ImportError:  # mink without its C helpers: mink.solve_ik itself
+            native = None
+        self._native: Any = native
+        n_arms = len(cell.arms)
+        self._jac_all = np.zeros((n_arms, 6, self.model.nv))
+        first = next(iter(self.tasks.values()))
+        self._cost = np.tile(np.asarray(first.cost, dtype=float), (n_arms, 1))
+        self._gain = float(first.gain)
+        self._lm = float(first.lm_damping)
         self._jac_cache: dict[str, np.ndarray] = {}
-        self.reference = bool(reference)
+        self.reference = bool(reference) or native is None
         self._prepare_bounds()
 
     def _prepare_bounds(self) -> None:
@@ -144,6 +171,19 @@ class IkSolver:
         self._vel_limit = np.asarray(velocity_limit.limit, dtype=float)
         self._A_none = np.zeros((0, nv))
         self._sense = np.zeros(nv, dtype=np.intc)
+        # Per arm: its block of the (diagonal-blocked) fixed Hessian and gradient.
+        self._blocks: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        for robot, dadr in self._dadr.items():
+            H_b = self._H_fixed[np.ix_(dadr, dadr)]
+            off = self._H_fixed[np.ix_(dadr, np.setdiff1d(np.arange(nv), dadr))]
+            if np.any(off != 0):
+                self.reference = True  # coupled arms: the block solve would not be exact
+                return
+            self._blocks[robot] = (H_b, self._c_fixed[dadr])
+        self._plans: dict[tuple[str, ...], tuple[Any, ...]] = {}
+        self._diag = np.arange(6)
+        self._A_arm = np.zeros((0, 6))
+        self._sense_arm = np.zeros(6, dtype=np.intc)
 
     def set_joint_positions(self, positions: Mapping[str, np.ndarray]) -> None:
         """Measured joint positions per robot (6,) [rad]; runs forward kinematics."""
@@ -185,14 +225,21 @@ class IkSolver:
         """
         mink = self._mink
         tasks: list[mink.Task] = []
+        robots: list[str] = []
+        poses: list[tuple[np.ndarray, np.ndarray]] = []
         for robot, (p, wxyz) in targets.items():
             if feedforward is not None and robot in feedforward:
                 v, w = feedforward[robot]
                 p = p + v / self.kp
                 wxyz = quat_mul_wxyz(quat_exp_wxyz(w / self.kp), wxyz)
+            if not self.reference:
+                robots.append(robot)
+                poses.append((p, wxyz))
+                continue
             task = self.tasks[robot]
             task.set_target(mink.SE3.from_rotation_and_translation(mink.SO3(wxyz), p))
             tasks.append(task)
+            robots.append(robot)
         if self.reference:
             tasks.append(self._damping)
             try:
@@ -201,26 +248,21 @@ class IkSolver:
                 )
             except mink.NoSolutionFound as exc:
                 raise SimError(f"ik: the QP has no solution ({exc})") from exc
+            by_robot = {r: v_all[self._dadr[r]] for r in robots}
         else:
-            v_all = self._solve_fast(tasks)
+            by_robot = self._solve_blocks(tuple(robots), poses)
         velocities: dict[str, np.ndarray] = {}
         tcp_velocity: dict[str, np.ndarray] = {}
         for robot, dadr in self._dadr.items():
-            qd = v_all[dadr] if robot in targets else np.zeros(len(dadr))
+            qd = by_robot[robot] if robot in by_robot else np.zeros(len(dadr))
             velocities[robot] = qd
             tcp_velocity[robot] = self.tcp_linear_jacobian(robot) @ qd
         return IkResult(velocities=velocities, tcp_velocity=tcp_velocity)
 
-    def _solve_fast(self, tasks: list[Any]) -> np.ndarray:
-        """mink's QP (see the module docstring) with the limits as simple bounds: (nv,)."""
-        H = self._H_fixed.copy()
-        c = self._c_fixed.copy()
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lower, upper) (nv,) on the displacement: mink's configuration and velocity
+        limits as simple bounds."""
         nv = self.model.nv
-        for task in tasks:
-            w, e, mu = task.compute_qp_residual(self.configuration)
-            H += w.T @ w
-            H.flat[:: nv + 1] += mu
-            c -= e @ w
         dt = self.dt_s
         upper = np.full(nv, 1e30)
         lower = np.full(nv, -1e30)
@@ -233,7 +275,69 @@ class IkSolver:
         if np.any(lower > upper):
             bad = [self.model.joint(int(j)).name for j in np.flatnonzero(lower > upper)]
             raise SimError(f"ik: the QP has no solution (joints {bad} cannot reach their range)")
-        x, _, exitflag, _ = daqp.solve(H, c, self._A_none, upper, lower, self._sense)
-        if exitflag <= 0:
-            raise SimError(f"ik: the QP has no solution (daqp exit flag {exitflag})")
-        return np.asarray(x) / dt
+        return lower, upper
+
+    def _plan(self, robots: tuple[str, ...]) -> tuple[Any, ...]:
+        """Index data of a set of driven arms (the same set tick after tick: kept)."""
+        plan = self._plans.get(robots)
+        if plan is None:
+            n, nv = len(robots), self.model.nv
+            idx = np.array([self._dadr[r] for r in robots])  # (n, 6)
+            # Flat positions of arm i's own columns in the (n, 6, nv) Jacobian buffer.
+            take = (np.arange(n)[:, None, None] * 6 + np.arange(6)[None, :, None]) * nv
+            take = take + idx[:, None, :]
+            H0 = np.array([self._blocks[r][0] for r in robots])
+            c0 = np.array([self._blocks[r][1] for r in robots])
+            sites = [self._site[r] for r in robots]
+            plan = self._plans[robots] = (idx, take, H0, c0, sites)
+        return plan
+
+    def _solve_blocks(
+        self, robots: tuple[str, ...], poses: list[tuple[np.ndarray, np.ndarray]]
+    ) -> dict[str, np.ndarray]:
+        """The QP arm by arm (see the module docstring): robot -> (6,) joint velocities.
+
+        The residuals are mink's FrameTask's (its native path: the same operations), on each
+        arm's own 6 columns, batched over the arms."""
+        if not robots:
+            return {}
+        idx, take, H0, c0, sites = self._plan(robots)
+        native = self._native
+        model, d = self.model, self.configuration.data
+        n = len(robots)
+        jac = self._jac_all[:n]
+        adj = np.empty((n, 6, 6))
+        jlog = np.empty((n, 6, 6))
+        error = np.empty((n, 6))
+        for i, (p, wxyz) in enumerate(poses):
+            sid = sites[i]
+            mujoco.mj_jacSite(model, d, jac[i, :3], jac[i, 3:], sid)
+            xmat = d.site_xmat[sid]
+            frame = native.xmat_xpos_to_wxyz_xyz(xmat, d.site_xpos[sid])
+            target = np.concatenate((wxyz, p))
+            adj[i] = native.se3_rotation_adjoint_from_xmat(xmat)
+            error[i] = native.se3_rminus(target, frame)
+            jlog[i] = native.se3_jlog(native.se3_inverse_multiply(target, frame))
+        J = jac.reshape(-1)[take]  # (n, 6, 6)
+        for i, robot in enumerate(robots):
+            self._jac_cache[robot] = J[i, :3]
+        cost = self._cost[:n]
+        W = cost[:, :, None] * -(jlog @ (adj @ J))
+        E = cost * (-self._gain * error)
+        H = H0 + W.transpose(0, 2, 1) @ W
+        if self._lm > 0:
+            H[:, self._diag, self._diag] += self._lm * np.einsum("ni,ni->n", E, E)[:, None]
+        c = c0 - (E[:, None, :] @ W)[:, 0]
+        x = np.linalg.solve(H, -c[..., None])[..., 0]
+        lower, upper = self._bounds()
+        lo, up = lower[idx], upper[idx]
+        for i in np.flatnonzero(((x > up) | (x < lo)).any(axis=1)):
+            # A bound is active: this arm's own QP with its bounds.
+            xi, _, exitflag, _ = daqp.solve(H[i], c[i], self._A_arm, up[i], lo[i], self._sense_arm)
+            if exitflag <= 0:
+                raise SimError(
+                    f"ik: the QP of arm {robots[i]} has no solution (daqp exit flag {exitflag})"
+                )
+            x[i] = xi
+        x /= self.dt_s
+        return dict(zip(robots, x, strict=True))

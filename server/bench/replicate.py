@@ -156,6 +156,62 @@ class _Record:
         return self.rows[:, 17]
 
 
+# Followers stand on a grid around the primary (spacing leaves their reach spheres apart at
+# home), each turned by its own yaw; their keypoints are Experiment 1's right-arm table,
+# permuted and shifted per follower (seeded), so every follower gets its own map.
+GRID_SPACING_M = 1.5
+YAWS_DEG = (90.0, 180.0, 270.0, 45.0, 135.0, 225.0, 315.0, 0.0)
+
+
+def followers_cell(n: int, seed: int = 0) -> Any:
+    """A cell of the paper's primary and `n` UR5e followers (1 <= n <= 15), each at its own
+    place and rotation with its own rearranged keypoints."""
+    from sim.config import (
+        BASE_IN_WORKSPACE_M,
+        EXP1_LEFT,
+        EXP1_RIGHT,
+        ArmConfig,
+        CellConfig,
+        translation,
+    )
+
+    if not 1 <= n <= 15:
+        raise ValueError(f"followers: must be 1..15, got {n}")
+    rng = np.random.default_rng(seed)
+    places = [(i, j) for i in range(-2, 3) for j in range(-2, 3) if (i, j) != (0, 0)]
+    places.sort(key=lambda ij: (abs(ij[0]) + abs(ij[1]), ij))
+    names = list(EXP1_RIGHT)
+    base_pts = np.array([EXP1_RIGHT[k] for k in names])
+    arms = [
+        ArmConfig(
+            name="primary",
+            role="primary",
+            T_world_base=translation(BASE_IN_WORKSPACE_M),
+            T_world_workspace=np.eye(4),
+            keypoints={k: np.array(v) for k, v in EXP1_LEFT.items()},
+        )
+    ]
+    for k in range(n):
+        i, j = places[k]
+        yaw = np.deg2rad(YAWS_DEG[k % len(YAWS_DEG)])
+        T_ws = translation((i * GRID_SPACING_M, j * GRID_SPACING_M, 0.0))
+        c, s_ = np.cos(yaw), np.sin(yaw)
+        T_ws[:2, :2] = [[c, -s_], [s_, c]]
+        # Rotate the workspace about the point its arm stands at, so places stay on the grid.
+        T_ws[:3, 3] -= T_ws[:3, :3] @ np.array(BASE_IN_WORKSPACE_M) - np.array(BASE_IN_WORKSPACE_M)
+        pts = base_pts[rng.permutation(len(names))] + rng.uniform(-0.05, 0.05, (len(names), 3))
+        arms.append(
+            ArmConfig(
+                name=f"follower_{k + 1}",
+                role="follower",
+                T_world_base=T_ws @ translation(BASE_IN_WORKSPACE_M),
+                T_world_workspace=T_ws,
+                keypoints=dict(zip(names, pts, strict=True)),
+            )
+        )
+    return CellConfig(arms=tuple(arms), name=f"bench_1_plus_{n}")
+
+
 def _trial(
     method: str,
     m: Any,
