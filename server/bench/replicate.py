@@ -55,6 +55,22 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--fast", action="store_true", help="step every run faster than real time (no timing)"
     )
     parser.add_argument(
+        "--cell",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="cell file: the primary runs the sequence through its keypoints; every follower "
+        "whose keypoints share the names gets a map (default: the paper's cell)",
+    )
+    parser.add_argument(
+        "--followers",
+        default=None,
+        metavar="N,N,...",
+        help="instead: for each N, a cell of the primary and N UR5e followers around a table, "
+        "each at its own place and rotation with its own keypoints (e.g. 1,3,7,15); one "
+        "method (the first of --methods), real time, with the machine floor per N",
+    )
+    parser.add_argument(
         "--floor-s",
         type=float,
         default=10.0,
@@ -95,28 +111,34 @@ class _Record:
     """Per-tick samples in preallocated arrays (few objects: no GC pauses while recording).
 
     Columns: 0 trajectory time (wall clock in real time, the loop's clock when stepped),
-    1 moving, 2-4 primary target, 5-7 primary tcp, 8-10 follower target, 11-13 follower tcp,
-    14 primary speed, 15 follower speed, 16 limited, 17 tick ms.
+    1 moving, 2-4 primary target, 5-7 primary tcp, 8 primary speed, 9 limited, 10 tick ms;
+    then per follower k (in `followers` order) 6 columns from 11 + 7 k: its target, its tcp,
+    and at 11 + 7 k + 6 its speed.
     """
 
-    def __init__(self, capacity: int) -> None:
-        self.data = np.full((capacity, 18), np.nan)
+    def __init__(self, capacity: int, followers: tuple[str, ...]) -> None:
+        self.followers = followers
+        self.data = np.full((capacity, 11 + 7 * len(followers)), np.nan)
         self.n = 0
 
-    def add(self, s: Any, primary: str, follower: str, moving: bool, t_s: float) -> None:
+    def add(self, s: Any, primary: str, moving: bool, t_s: float) -> None:
         if self.n >= len(self.data):
             return
-        p, f = s.robots[primary], s.robots[follower]
+        p = s.robots[primary]
         row = self.data[self.n]
         row[0], row[1] = t_s, moving
         for col, value in ((2, p.target_position), (5, p.actual_position)):
             if value is not None:
                 row[col : col + 3] = value
-        for col, value in ((8, f.target_position), (11, f.actual_position)):
-            if value is not None:
-                row[col : col + 3] = value
-        row[14], row[15] = p.speed_mps, f.speed_mps
-        row[16], row[17] = s.speed_scale < 1.0, s.last_tick_ms
+        row[8], row[9], row[10] = p.speed_mps, s.speed_scale < 1.0, s.last_tick_ms
+        for k, name in enumerate(self.followers):
+            f = s.robots[name]
+            col = 11 + 7 * k
+            if f.target_position is not None:
+                row[col : col + 3] = f.target_position
+            if f.actual_position is not None:
+                row[col + 3 : col + 6] = f.actual_position
+            row[col + 6] = f.speed_mps
         self.n += 1
 
     @property
@@ -131,29 +153,40 @@ class _Record:
     def moving(self) -> np.ndarray:
         return self.rows[:, 1] > 0.5
 
+    def cmd(self, k: int = 0) -> np.ndarray:
+        """Follower k's target (workspace frame)."""
+        return self.rows[:, 11 + 7 * k : 14 + 7 * k]
+
+    def act(self, k: int = 0) -> np.ndarray:
+        """Follower k's tcp (workspace frame)."""
+        return self.rows[:, 14 + 7 * k : 17 + 7 * k]
+
+    def speed(self, k: int = 0) -> np.ndarray:
+        return self.rows[:, 17 + 7 * k]
+
     @property
     def follower_cmd(self) -> np.ndarray:
-        return self.rows[:, 8:11]
+        return self.cmd(0)
 
     @property
     def follower_act(self) -> np.ndarray:
-        return self.rows[:, 11:14]
+        return self.act(0)
 
     @property
     def primary_speed(self) -> np.ndarray:
-        return self.rows[:, 14]
+        return self.rows[:, 8]
 
     @property
     def follower_speed(self) -> np.ndarray:
-        return self.rows[:, 15]
+        return self.speed(0)
 
     @property
     def limited(self) -> np.ndarray:
-        return self.rows[:, 16] > 0.5
+        return self.rows[:, 9] > 0.5
 
     @property
     def tick_ms(self) -> np.ndarray:
-        return self.rows[:, 17]
+        return self.rows[:, 10]
 
 
 # Followers stand on a grid around the primary (spacing leaves their reach spheres apart at
@@ -214,7 +247,7 @@ def followers_cell(n: int, seed: int = 0) -> Any:
 
 def _trial(
     method: str,
-    m: Any,
+    maps: dict[str, Any],
     *,
     realtime: bool,
     feedforward: bool,
@@ -222,26 +255,32 @@ def _trial(
     dwell_s: float,
     rate_hz: float,
     models: tuple[Any, Any],
+    cell: Any,
     sequence: tuple[str, ...] = SEQUENCE,
 ) -> dict[str, Any]:
+    """One run of the sequence on `cell`; maps: follower -> its map (followers without one
+    hold still and are not scored)."""
     # Submodules, not the packages' __init__: see the note in `run`.
-    from sim.config import HOME_TCP_M, paper_cell
+    from sim.config import DEFAULT_BOX_HI_M, DEFAULT_BOX_LO_M, HOME_TCP_M
     from sim.loop import ControlLoop
     from sim.loop_config import LoopConfig
     from sim.mujoco_backend import MujocoBackend
 
-    cell = paper_cell()
-    primary, follower = cell.primary, cell.followers[0]
-    traj_points = np.array([HOME_TCP_M] + [list(primary.keypoints[k]) for k in sequence])
+    primary = cell.primary
+    followers = tuple(f.name for f in cell.followers if f.name in maps)
+    box = primary.box_or(DEFAULT_BOX_LO_M, DEFAULT_BOX_HI_M)
+    start_p = np.clip(np.array(HOME_TCP_M), box.lo_m, box.hi_m)
+    traj_points = np.array([start_p] + [list(primary.keypoints[k]) for k in sequence])
     traj = Trajectory(traj_points, move_s, dwell_s)
     model, ik_model = models
     backend = MujocoBackend(cell, model)
     n_ticks = round((traj.duration_s + 0.2) * rate_hz)
     config = LoopConfig(rate_hz=rate_hz, feedforward=feedforward)
     loop = ControlLoop(cell, backend, config, ik_model=ik_model)
-    loop.set_follower_map(follower.name, m, map_id=method, force=True)
+    for name in followers:
+        loop.set_follower_map(name, maps[name], map_id=method, force=True)
     # Real time can run a few more ticks than planned (skipped slots): leave room.
-    rec = _Record(n_ticks + round(2 * rate_hz) + 1000)
+    rec = _Record(n_ticks + round(2 * rate_hz) + 1000, followers)
     moving_flag = [False]
 
     clock: list[float | None] = [None]  # wall-clock start of a real-time run
@@ -249,7 +288,7 @@ def _trial(
     def listen(s: Any) -> None:
         t0 = clock[0]
         t_s = s.loop_time_s if t0 is None else time.perf_counter() - t0
-        rec.add(s, primary.name, follower.name, moving_flag[0], t_s)
+        rec.add(s, primary.name, moving_flag[0], t_s)
 
     p0, _, _ = traj.at(0.0)
     loop.set_primary_target(p0, DOWN_WXYZ)
@@ -289,23 +328,34 @@ def _trial(
         backend.close()
 
     t = rec.t
-    f_cmd, f_act = rec.follower_cmd, rec.follower_act
     moving = rec.moving
-    settled, settled_tracking = [], []
-    for target, t_settle in zip(sequence, traj.settle_times(), strict=True):
-        i = int(np.searchsorted(t, t_settle))
-        i = min(i, len(t) - 1)
-        settled.append(float(np.linalg.norm(f_act[i] - follower.keypoints[target]) * 1e3))
-        settled_tracking.append(float(np.linalg.norm(f_act[i] - f_cmd[i]) * 1e3))
-    track = np.linalg.norm(f_cmd - f_act, axis=1)
+    per_follower: dict[str, dict[str, Any]] = {}
+    for k, name in enumerate(followers):
+        f_cmd, f_act = rec.cmd(k), rec.act(k)
+        keypoints = cell.arm(name).keypoints
+        settled, settled_tracking = [], []
+        for target, t_settle in zip(sequence, traj.settle_times(), strict=True):
+            i = min(int(np.searchsorted(t, t_settle)), len(t) - 1)
+            if target in keypoints:
+                settled.append(float(np.linalg.norm(f_act[i] - keypoints[target]) * 1e3))
+            settled_tracking.append(float(np.linalg.norm(f_act[i] - f_cmd[i]) * 1e3))
+        track = np.linalg.norm(f_cmd - f_act, axis=1)
+        per_follower[name] = {
+            "settled_error_mm": settled,
+            "settled_error_max_mm": max(settled) if settled else float("nan"),
+            "settled_tracking_error_mm": settled_tracking,
+            "follower_speed_max_mps": float(np.nan_to_num(rec.speed(k)).max()),
+            "tracking_error_moving_mm": float(np.nanmean(track[moving]) * 1e3),
+        }
+    first = per_follower[followers[0]]
     p_speed = np.nan_to_num(rec.primary_speed)
-    f_speed = np.nan_to_num(rec.follower_speed)
     out: dict[str, Any] = {
-        "settled_error_mm": settled,
-        "settled_tracking_error_mm": settled_tracking,
-        "follower_speed_max_mps": float(f_speed.max()),
+        "followers": per_follower,
+        "settled_error_mm": first["settled_error_mm"],
+        "settled_tracking_error_mm": first["settled_tracking_error_mm"],
+        "follower_speed_max_mps": first["follower_speed_max_mps"],
         "primary_speed_max_mps": float(p_speed.max()),
-        "tracking_error_moving_mm": float(np.nanmean(track[moving]) * 1e3),
+        "tracking_error_moving_mm": first["tracking_error_moving_mm"],
         "limited_fraction": float(np.mean(rec.limited)),
         "ticks": int(snap.seq),
         # Over the whole run (the snapshot's own percentiles cover the last 2000 ticks).
@@ -421,7 +471,8 @@ def run(args: argparse.Namespace) -> int:
     from mapping.api import METHODS, fit
     from mapping.quality import quality as map_quality
     from server.errors import ServerError
-    from sim.config import paper_cell
+    from sim.cell_file import load_cell
+    from sim.config import DEFAULT_BOX_HI_M, DEFAULT_BOX_LO_M
     from sim.ik import build_ik_model
     from sim.scene import build_model
 
@@ -440,27 +491,38 @@ def run(args: argparse.Namespace) -> int:
             raise ServerError(f"--{name.replace('_', '-')}: must be a positive number")
     if not np.isfinite(args.floor_s) or not 0 <= args.floor_s <= 600:
         raise ServerError("--floor-s: must be a number of seconds in [0, 600]")
-    cell = paper_cell()
+    if args.followers is not None:
+        return _run_followers(args, methods[0], sequence)
+    cell = load_cell(args.cell)
+    names = tuple(k for k in SEQUENCE[:4] if k in cell.primary.keypoints)
+    scored = [f for f in cell.followers if len(names) >= 4 and all(k in f.keypoints for k in names)]
+    if not scored or any(k not in cell.primary.keypoints for k in sequence):
+        raise ServerError(
+            "--cell: the primary and at least one follower need the keypoints "
+            f"{list(SEQUENCE[:4])} (the sequence visits them)"
+        )
     models = (build_model(cell), build_ik_model(cell))
-    src = cell.primary.keypoint_array(("red", "blue", "green", "yellow"))
-    dst = cell.followers[0].keypoint_array(("red", "blue", "green", "yellow"))
+    src = cell.primary.keypoint_array(names)
     results: dict[str, dict[str, Any]] = {}
     records: dict[str, Any] = {}
     rows = []
     for method in methods:
         t0 = time.perf_counter()
-        m = fit(method, src, dst)
-        fit_s = time.perf_counter() - t0
-        quality = map_quality(m, (0.2, -0.2, 0.85), (1.0, 0.8, 1.45), spacing=0.02)
+        maps = {f.name: fit(method, src, f.keypoint_array(names)) for f in scored}
+        fit_s = (time.perf_counter() - t0) / len(maps)
+        m = maps[scored[0].name]
+        box = cell.primary.box_or(DEFAULT_BOX_LO_M, DEFAULT_BOX_HI_M)
+        quality = map_quality(m, box.lo_m, box.hi_m, spacing=0.02)
         common = dict(
             move_s=args.move_s,
             dwell_s=args.dwell_s,
             rate_hz=args.rate_hz,
             models=models,
             sequence=sequence,
+            cell=cell,
         )
-        with_ff = _trial(method, m, realtime=not args.fast, feedforward=True, **common)
-        no_ff = _trial(method, m, realtime=False, feedforward=False, **common)
+        with_ff = _trial(method, maps, realtime=not args.fast, feedforward=True, **common)
+        no_ff = _trial(method, maps, realtime=False, feedforward=False, **common)
         records[method] = with_ff.pop("record")
         no_ff.pop("record")
         ratio = with_ff["follower_speed_max_mps"] / max(with_ff["primary_speed_max_mps"], 1e-9)
@@ -486,6 +548,10 @@ def run(args: argparse.Namespace) -> int:
             "map_max_gradient": quality.max_gradient,
             "map_min_det": quality.min_det,
             "fit_s": fit_s,
+            "followers": {
+                k: {"settled_error_mm": v["settled_error_mm"]}
+                for k, v in with_ff["followers"].items()
+            },
         }
         results[method] = res
         rows.append(
@@ -527,6 +593,7 @@ def run(args: argparse.Namespace) -> int:
         )
     doc = {
         "mode": "fast" if args.fast else "realtime",
+        "cell": cell.name,
         "sequence": list(sequence),
         "move_s": args.move_s,
         "dwell_s": args.dwell_s,
@@ -538,4 +605,91 @@ def run(args: argparse.Namespace) -> int:
     if args.png is not None:
         _figure(args.png, results, records)
         print(f"figure: {args.png}")
+    return 0
+
+
+def _parse_counts(text: str) -> list[int]:
+    from server.errors import ServerError
+
+    try:
+        counts = [int(x) for x in str(text).split(",") if x.strip()]
+    except ValueError:
+        counts = []
+    if not counts or any(not 1 <= n <= 15 for n in counts):
+        raise ServerError(f"--followers: need comma-separated counts in 1..15, got {text!r}")
+    return counts
+
+
+def _run_followers(args: argparse.Namespace, method: str, sequence: tuple[str, ...]) -> int:
+    """`--followers N,...`: one real-time run per cell size, its machine floor right after."""
+    from mapping.api import fit
+    from sim.cell_file import check_cell
+    from sim.ik import build_ik_model
+    from sim.scene import build_model
+
+    counts = _parse_counts(args.followers)
+    names = ("red", "blue", "green", "yellow")
+    rows, sizes = [], {}
+    for n in counts:
+        cell = followers_cell(n)
+        check_cell(cell, source=cell.name)  # no arms collide at home, every box reachable
+        src = cell.primary.keypoint_array(names)
+        maps = {f.name: fit(method, src, f.keypoint_array(names)) for f in cell.followers}
+        models = (build_model(cell), build_ik_model(cell))
+        res = _trial(
+            method,
+            maps,
+            realtime=not args.fast,
+            feedforward=True,
+            move_s=args.move_s,
+            dwell_s=args.dwell_s,
+            rate_hz=args.rate_hz,
+            models=models,
+            cell=cell,
+            sequence=sequence,
+        )
+        res.pop("record")
+        settled = {k: v["settled_error_max_mm"] for k, v in res["followers"].items()}
+        floor = None
+        if not args.fast and args.floor_s > 0:
+            floor = machine_floor(res["tick_p50_ms"] * 1e-3, args.rate_hz, args.floor_s)
+        size = {
+            "arms": n + 1,
+            "loop_rate_hz": res["loop_rate_hz"],
+            "tick_p50_ms": res["tick_p50_ms"],
+            "tick_p99_ms": res["tick_p99_ms"],
+            "deadline_misses": res["deadline_misses"],
+            "deadline_miss_rate": res["deadline_miss_rate"],
+            "ticks": res["ticks"],
+            "settled_error_max_mm": settled,
+            "worst_settled_error_mm": max(settled.values()),
+            "mujoco_warnings": res["mujoco_warnings"],
+            "machine_floor": floor,
+        }
+        sizes[str(n)] = size
+        rows.append(
+            [
+                f"1+{n}",
+                size["loop_rate_hz"],
+                size["tick_p50_ms"],
+                size["tick_p99_ms"],
+                size["deadline_miss_rate"],
+                None if floor is None else floor["deadline_miss_rate"],
+                size["worst_settled_error_mm"],
+            ]
+        )
+    headers = ["arms", "rate Hz", "p50 ms", "p99 ms", "miss rate", "floor miss", "settled max mm"]
+    title = f"Many followers: Experiment 1 on the primary, {method} maps, {args.rate_hz:g} Hz"
+    print(format_table(headers, rows, title=title))
+    doc = {
+        "mode": "fast" if args.fast else "realtime",
+        "method": method,
+        "sequence": list(sequence),
+        "move_s": args.move_s,
+        "dwell_s": args.dwell_s,
+        "rate_hz": args.rate_hz,
+        "floor_s": args.floor_s,
+        "followers": sizes,
+    }
+    write_json(args.json, "replicate_followers", doc)
     return 0

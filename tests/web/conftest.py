@@ -74,15 +74,16 @@ class Stack:
         wait_for(lambda: not self.snapshot().estop, 5, "the loop to reset")
 
 
-@pytest.fixture(scope="package")
-def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+@contextlib.contextmanager
+def running_stack(data_dir: Path, **settings: Any) -> Iterator[Stack]:
+    """A replica stack on free loopback ports (settings beyond the tests' defaults given)."""
     import uvicorn
 
     from server.app import create_app
     from server.settings import load_settings
 
-    settings = load_settings(
-        data_dir=tmp_path_factory.mktemp("replica-ui"),
+    options = dict(
+        data_dir=data_dir,
         port=0,
         ui_port=0,
         api_token=TOKEN,
@@ -91,7 +92,8 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         ui=True,
         log_level="warning",
     )
-    app = create_app(settings)
+    options.update(settings)
+    app = create_app(load_settings(**options))
     config = uvicorn.Config(app, host="127.0.0.1", port=0, log_level="warning", lifespan="on")
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, name="uvicorn-web-tests", daemon=True)
@@ -111,6 +113,12 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
 
 
 @pytest.fixture(scope="package")
+def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    with running_stack(tmp_path_factory.mktemp("replica-ui")) as s:
+        yield s
+
+
+@pytest.fixture(scope="package")
 def browser() -> Iterator[Any]:
     from playwright.sync_api import sync_playwright
 
@@ -126,7 +134,7 @@ def browser() -> Iterator[Any]:
             instance.close()
 
 
-def _open_tab(browser: Any, stack: Stack, contexts: list[Any]) -> Any:
+def open_tab(browser: Any, stack: Stack, contexts: list[Any]) -> Any:
     before = set(stack.ui.server.get_clients())
     context = browser.new_context(viewport={"width": 1100, "height": 720})
     contexts.append(context)
@@ -147,7 +155,7 @@ def tabs(browser: Any, stack: Stack) -> Iterator[tuple[Any, Any]]:
     viser client into a software-rendered browser is the slowest step of these tests."""
     contexts: list[Any] = []
     try:
-        yield _open_tab(browser, stack, contexts), _open_tab(browser, stack, contexts)
+        yield open_tab(browser, stack, contexts), open_tab(browser, stack, contexts)
     finally:
         for context in contexts:
             # A browser already gone must not hide the test's result.
