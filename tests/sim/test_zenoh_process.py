@@ -385,3 +385,66 @@ def test_serve_drives_robot_sim_over_zenoh_peer_to_peer(procs, tmp_path):
 @pytest.mark.slow
 def test_serve_drives_robot_sim_through_a_router_in_client_mode(procs, tmp_path):
     _end_to_end(procs, tmp_path, "client")
+
+
+@pytest.mark.slow
+def test_three_arm_cell_over_zenoh(procs, tmp_path):
+    """`replica serve --cell` drives `replica robot-sim --cell` (another process) over Zenoh:
+    the UR3e follower under its own namespace (`cell/ur3e_side`) and the UR5e follower both
+    settle within 5 mm of their mapped targets."""
+    cell = str(REPO / "sim" / "cells" / "three_arms.toml")
+    ep = free_endpoint()
+    sim = Proc(
+        [sys.executable, "-m", "server.cli", "robot-sim", "--cell", cell, "--zenoh-listen", ep],
+        "robot-sim: ready",
+    )
+    procs.append(sim)
+    sim.wait_ready()
+    assert "robots=primary,ur3e_side,ur5e_far" in "".join(sim.lines)
+    # Four processes of three arms on a shared 2-core machine: states may come 100+ ms late
+    # (the default timeout) with no fault in the code; a wider timeout keeps the test on the
+    # cell's wiring, which the Zenoh timeout tests cover on their own.
+    env = {"REPLICA_CELL": cell, "REPLICA_ZENOH__STATE_TIMEOUT_S": "0.5"}
+    serve, url = _serve(tmp_path / "data", ep, env)
+    procs.append(serve)
+    t = Teleop(url)
+    followers = ("ur3e_side", "ur5e_far")
+    try:
+        _until(lambda: t.state()["loop"] is not None, 30, "loop running")
+        if t.state()["fault"]:
+            t.post("reset")
+        _until(
+            lambda: all(t.state()["robots"][f]["map_id"] is not None for f in followers),
+            120,
+            "demo maps",
+        )
+        for primary in ([0.6, 0.3, 1.15], [0.68, 0.24, 1.05]):
+            t.target = primary
+
+            faults: list[str] = []
+
+            def settled(primary: list[float] = primary, faults: list[str] = faults) -> bool:
+                s = t.state()
+                if s["fault"] is not None:
+                    # A stall on this shared machine can latch a stale-state fault: reset
+                    # (at most a few times) and go on, as _follower_reaches does.
+                    faults.append(s["fault"])
+                    if len(faults) > 3:
+                        pytest.fail(f"faults while following: {faults}")
+                    t.http.post("/reset")
+                    return False
+                if not s["engaged"]:
+                    t.http.post("/engage")
+                    return False
+                for name in ("primary", *followers):
+                    r = s["robots"][name]
+                    if r["actual"] is None or r["target"] is None:
+                        return False
+                    err = np.subtract(r["actual"]["position"], r["target"]["position"])
+                    if np.linalg.norm(err) > 0.005:
+                        return False
+                return bool(np.allclose(s["robots"]["primary"]["target"]["position"], primary))
+
+            _until(settled, 90, f"every arm settles for primary target {primary}")
+    finally:
+        t.close()

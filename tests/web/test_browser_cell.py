@@ -12,7 +12,7 @@ import pytest
 
 from tests.web.conftest import DOWN_WXYZ, open_tab, running_stack, screenshot, wait_for
 
-pytestmark = pytest.mark.browser
+pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
 
 CELL = Path(__file__).resolve().parents[2] / "sim" / "cells" / "three_arms.toml"
 FOLLOWERS = ("ur3e_side", "ur5e_far")
