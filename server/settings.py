@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field, field_validator
+from pydantic import BaseModel, Field, create_model, field_validator
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
@@ -19,30 +19,50 @@ from pydantic_settings import (
     TomlConfigSettingsSource,
 )
 
-from sim.config import DEFAULT_BOX_HI_M, DEFAULT_BOX_LO_M
+# The loop settings a user may give: name -> (bounds, description). Their types and defaults
+# are `sim.LoopConfig`'s, declared once there (the box default once in `sim.config`);
+# `LoopSettings` is built from both, so the two cannot drift apart.
+_LOOP_SETTINGS: dict[str, tuple[dict[str, float], str]] = {
+    "rate_hz": ({"gt": 0, "le": 2000}, "Control loop rate [Hz]."),
+    "kp": ({"gt": 0}, "Proportional gain of x_dot = kp (x - x_bar) [1/s]."),
+    "feedforward": ({}, "Add J_Phi(p) v_primary to follower commands."),
+    "max_speed_mps": ({"gt": 0}, "Follower Cartesian speed limit [m/s]."),
+    "max_joint_speed_rps": ({"gt": 0}, "Joint speed limit [rad/s]."),
+    "watchdog_timeout_s": ({"gt": 0}, "Primary target timeout [s]."),
+    "blend_s": ({"ge": 0}, "Map switch blend time [s]."),
+    "max_gradient": ({"gt": 0}, "Map admission: largest allowed max gradient over the box."),
+    "workspace_lo_m": (
+        {},
+        "Lower corner of the workspace box of arms whose cell entry names none [m].",
+    ),
+    "workspace_hi_m": (
+        {},
+        "Upper corner of the workspace box of arms whose cell entry names none [m].",
+    ),
+}
 
 
-class LoopSettings(BaseModel):
-    """Control loop and safety (see sim/); env: `REPLICA_CONTROL__RATE_HZ=250`."""
+def _loop_settings_model() -> type[BaseModel]:
+    import typing
+    from dataclasses import fields
 
-    rate_hz: float = Field(500.0, gt=0, le=2000, description="Control loop rate [Hz].")
-    kp: float = Field(2.0, gt=0, description="Proportional gain of x_dot = kp (x - x_bar) [1/s].")
-    feedforward: bool = Field(True, description="Add J_Phi(p) v_primary to follower commands.")
-    max_speed_mps: float = Field(0.25, gt=0, description="Follower Cartesian speed limit [m/s].")
-    max_joint_speed_rps: float = Field(1.0, gt=0, description="Joint speed limit [rad/s].")
-    watchdog_timeout_s: float = Field(0.2, gt=0, description="Primary target timeout [s].")
-    blend_s: float = Field(1.0, ge=0, description="Map switch blend time [s].")
-    max_gradient: float = Field(
-        50.0, gt=0, description="Map admission: largest allowed max gradient over the box."
+    from sim.loop_config import LoopConfig
+
+    hints = typing.get_type_hints(LoopConfig)
+    defaults = {f.name: f.default for f in fields(LoopConfig)}
+    spec: dict[str, Any] = {
+        name: (hints[name], Field(defaults[name], description=text, **bounds))  # type: ignore[arg-type]
+        for name, (bounds, text) in _LOOP_SETTINGS.items()
+    }
+    return create_model(  # type: ignore[call-overload, no-any-return]
+        "LoopSettings",
+        __doc__="Control loop and safety (see sim/); env: `REPLICA_CONTROL__RATE_HZ=250`.",
+        __module__=__name__,
+        **spec,
     )
-    workspace_lo_m: tuple[float, float, float] = Field(
-        DEFAULT_BOX_LO_M,
-        description="Lower corner of the workspace box of arms whose cell entry names none [m].",
-    )
-    workspace_hi_m: tuple[float, float, float] = Field(
-        DEFAULT_BOX_HI_M,
-        description="Upper corner of the workspace box of arms whose cell entry names none [m].",
-    )
+
+
+LoopSettings = _loop_settings_model()
 
 
 class ZenohSettings(BaseModel):
@@ -105,7 +125,7 @@ class Settings(BaseSettings):
     )
     menagerie_dir: Path | None = Field(None, description="MuJoCo Menagerie folder (optional).")
     log_level: Literal["debug", "info", "warning", "error"] = "info"
-    control: LoopSettings = Field(default_factory=LoopSettings)
+    control: LoopSettings = Field(default_factory=LoopSettings)  # type: ignore[valid-type]
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
 
     @field_validator("api_token")

@@ -1,7 +1,8 @@
 """`LoopConfig`: the control loop's and safety layer's settings.
 
-The first fields mirror `server.settings.LoopSettings` one to one (the server builds this with
-`LoopConfig(**settings.control.model_dump())`); the rest are tuning with safe defaults.
+`server.settings.LoopSettings` exposes the first fields as settings, taking their types and
+defaults from here (the server builds this with `LoopConfig(**settings.control.model_dump())`);
+the rest are tuning with safe defaults.
 """
 
 from __future__ import annotations

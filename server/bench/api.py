@@ -57,7 +57,22 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add("--methods", nargs="*", default=None, help="methods to fit (default: all)")
     add("--seed", type=int, default=0)
     add("--no-loop", action="store_true", help="start the own server without the control loop")
+    add(
+        "--cell",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="cell file of the own server "
+        "(its primary and first follower get the workspaces; default: the paper's)",
+    )
     add_output_arguments(parser)
+
+
+def _keypoints_or(arm: Any, default: dict[str, Any]) -> dict[str, Any]:
+    """The arm's cell keypoints when it has the Experiment 1 names, else the paper's."""
+    if all(k in arm.keypoints for k in default):
+        return {k: [float(v) for v in arm.keypoints[k]] for k in default}
+    return default
 
 
 class Api:
@@ -255,7 +270,10 @@ def run(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(args.seed)
     own = args.url is None
     if own:
-        server = start_server(*(["--no-loop"] if args.no_loop else []))
+        flags = (["--no-loop"] if args.no_loop else []) + (
+            ["--cell", str(args.cell)] if args.cell is not None else []
+        )
+        server = start_server(*flags)
     else:
         token = args.token or os.environ.get("REPLICA_API_TOKEN")
         if not token:
@@ -266,7 +284,16 @@ def run(args: argparse.Namespace) -> int:
     names = (f"bench{tag}-left", f"bench{tag}-right")
     maps_made: list[int] = []
     try:
-        for name, robot, kps in ((names[0], "left_arm", LEFT), (names[1], "right_arm", RIGHT)):
+        from sim.cell_file import load_cell
+
+        cell = load_cell(args.cell, check=False)
+        lead = cell.primary
+        follow = cell.followers[0] if cell.followers else lead
+        pairs = (
+            (names[0], lead.name, _keypoints_or(lead, LEFT)),
+            (names[1], follow.name, _keypoints_or(follow, RIGHT)),
+        )
+        for name, robot, kps in pairs:
             body = {
                 "name": name,
                 "robot": robot,

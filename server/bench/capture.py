@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -35,6 +36,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default="1280x960,640x480",
         help="resolutions of the accuracy runs (1280x960,640x480); the "
         "first gives error_mm_median / error_mm_max",
+    )
+    parser.add_argument(
+        "--cell", type=Path, default=None, metavar="FILE", help="cell file (default: the paper's)"
     )
 
 
@@ -102,11 +106,9 @@ def _errors(cell: Any, tags: Any, model: Any, data: Any, w: int, h: int) -> tupl
     return errors, missing
 
 
-def _frame_times(repeats: int) -> dict[str, dict[str, float]]:
-    from sim import paper_cell
+def _frame_times(repeats: int, cell: Any) -> dict[str, dict[str, float]]:
     from sim.capture import TwinRenderer, detect_tags, estimate_tag_pose, twin_camera
 
-    cell = paper_cell(1)
     tags, model, data = _twin(cell)
     size = next(iter(tags.tag_maps.values())).tag_size_m
     cams = [model.camera(i).name for i in range(model.ncam)]
@@ -137,8 +139,10 @@ def run(args: argparse.Namespace) -> int:
 
     # MuJoCo reads MUJOCO_GL when it is imported: before anything imports sim.
     os.environ.setdefault("MUJOCO_GL", "egl" if ctypes.util.find_library("EGL") else "osmesa")
+    from dataclasses import replace
+
     from server.errors import SettingsError
-    from sim.config import CellConfig, arm_at, paper_cell
+    from sim.cell_file import load_cell
 
     if not 1 <= args.layouts <= 1000:
         raise SettingsError("--layouts: must be in 1..1000")
@@ -147,23 +151,18 @@ def run(args: argparse.Namespace) -> int:
     resolutions = _resolutions(args.error_resolutions)
 
     t_start = time.perf_counter()
-    frame = _frame_times(args.repeats)
+    base = load_cell(args.cell)
+    frame = _frame_times(args.repeats, base)
     rng = np.random.default_rng(args.seed)
-    base = paper_cell(1)
     per_res: dict[str, dict[str, Any]] = {
         f"{w}x{h}": {"errors": [], "missing": 0} for w, h in resolutions
     }
     for _ in range(args.layouts):
+        # The cell's arms where they stand, each with a random layout of its blocks.
         arms = tuple(
-            arm_at(
-                a.name,
-                a.role,
-                tuple(a.T_world_workspace[:3, 3]),
-                random_layout(rng, tuple(a.keypoints)),
-            )
-            for a in base.arms
+            replace(a, keypoints=random_layout(rng, tuple(a.keypoints))) for a in base.arms
         )
-        cell = CellConfig(arms=arms)
+        cell = replace(base, arms=arms)
         tags, model, data = _twin(cell)
         for w, h in resolutions:
             errs, missing = _errors(cell, tags, model, data, w, h)

@@ -257,6 +257,7 @@ def _trial(
     models: tuple[Any, Any],
     cell: Any,
     sequence: tuple[str, ...] = SEQUENCE,
+    timers: dict[str, float] | None = None,
 ) -> dict[str, Any]:
     """One run of the sequence on `cell`; maps: follower -> its map (followers without one
     hold still and are not scored)."""
@@ -279,6 +280,8 @@ def _trial(
     loop = ControlLoop(cell, backend, config, ik_model=ik_model)
     for name in followers:
         loop.set_follower_map(name, maps[name], map_id=method, force=True)
+    if timers is not None:
+        _time_parts(loop, backend, timers)
     # Real time can run a few more ticks than planned (skipped slots): leave room.
     rec = _Record(n_ticks + round(2 * rate_hz) + 1000, followers)
     moving_flag = [False]
@@ -326,6 +329,8 @@ def _trial(
     finally:
         loop.stop()
         backend.close()
+        if timers is not None:
+            loop._restore_apply_map()
 
     t = rec.t
     moving = rec.moving
@@ -620,6 +625,55 @@ def _parse_counts(text: str) -> list[int]:
     return counts
 
 
+def _time_parts(loop: Any, backend: Any, timers: dict[str, list[float]]) -> None:
+    """Wrap the parts of a tick with clocks (about 1 us each): per tick, the time spent in each
+    part is appended to `timers[part]` [s]. Parts: the IK (sim/ik.py), the twin
+    (sim/mujoco_backend.py), the maps (mapping/, through the loop's `_apply_map`), the
+    snapshot, the whole tick; the rest is the loop's own Python (targets, safety, limits)."""
+    import sim.loop as loop_module
+
+    current: dict[str, float] = {}
+
+    def wrap(label: str, fn: Any) -> Any:
+        current[label] = 0.0
+        timers[label] = []
+
+        def timed(*a: Any, **k: Any) -> Any:
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                current[label] += time.perf_counter() - t0
+
+        return timed
+
+    def tick(*a: Any, **k: Any) -> Any:
+        for label in current:
+            current[label] = 0.0
+        t0 = time.perf_counter()
+        try:
+            return inner_tick(*a, **k)
+        finally:
+            current["tick"] = time.perf_counter() - t0
+            for label, value in current.items():
+                timers[label].append(value)
+
+    ik = loop._ik
+    ik.set_joint_positions = wrap("ik_fk", ik.set_joint_positions)
+    ik.solve = wrap("ik_solve", ik.solve)
+    backend.step = wrap("twin_step", backend.step)
+    backend.read_state = wrap("twin_read_state", backend.read_state)
+    backend.send_joint_velocities = wrap("twin_send", backend.send_joint_velocities)
+    loop._publish = wrap("publish", loop._publish)
+    inner_tick = loop._tick
+    current["tick"] = 0.0
+    timers["tick"] = []
+    loop._tick = tick
+    original = loop_module._apply_map
+    loop_module._apply_map = wrap("maps", original)
+    loop._restore_apply_map = lambda: setattr(loop_module, "_apply_map", original)
+
+
 def _run_followers(args: argparse.Namespace, method: str, sequence: tuple[str, ...]) -> int:
     """`--followers N,...`: one real-time run per cell size, its machine floor right after."""
     from mapping.api import fit
@@ -636,6 +690,7 @@ def _run_followers(args: argparse.Namespace, method: str, sequence: tuple[str, .
         src = cell.primary.keypoint_array(names)
         maps = {f.name: fit(method, src, f.keypoint_array(names)) for f in cell.followers}
         models = (build_model(cell), build_ik_model(cell))
+        timers: dict[str, list[float]] | None = {} if args.fast else None
         res = _trial(
             method,
             maps,
@@ -647,8 +702,16 @@ def _run_followers(args: argparse.Namespace, method: str, sequence: tuple[str, .
             models=models,
             cell=cell,
             sequence=sequence,
+            timers=timers,
         )
         res.pop("record")
+        breakdown = None
+        if timers is not None:
+            # Medians over ticks: a shared machine's stalls would swamp means.
+            per_tick = {k: np.array(v) for k, v in timers.items()}
+            rest = per_tick["tick"] - sum(v for k, v in per_tick.items() if k != "tick")
+            breakdown = {k: 1e3 * float(np.median(v)) for k, v in per_tick.items()}
+            breakdown["loop_rest"] = 1e3 * float(np.median(rest))
         settled = {k: v["settled_error_max_mm"] for k, v in res["followers"].items()}
         floor = None
         if not args.fast and args.floor_s > 0:
@@ -665,8 +728,12 @@ def _run_followers(args: argparse.Namespace, method: str, sequence: tuple[str, .
             "worst_settled_error_mm": max(settled.values()),
             "mujoco_warnings": res["mujoco_warnings"],
             "machine_floor": floor,
+            "profile_ms_per_tick": breakdown,
         }
         sizes[str(n)] = size
+        if breakdown is not None:
+            parts = ", ".join(f"{k} {v:.3f}" for k, v in breakdown.items())
+            print(f"1+{n} median ms per tick: {parts}", flush=True)
         rows.append(
             [
                 f"1+{n}",

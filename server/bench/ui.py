@@ -45,6 +45,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--browsers", default="0,1,3", help="comma-separated browser counts (default 0,1,3)"
     )
     parser.add_argument("--seconds", type=float, default=10.0, help="window per setting [s]")
+    parser.add_argument(
+        "--cell", type=Path, default=None, metavar="FILE", help="cell file (default: the paper's)"
+    )
     parser.add_argument("--warmup", type=float, default=3.0, help="settling time [s]")
     parser.add_argument("--radius", type=float, default=0.05, help="target circle radius [m]")
     parser.add_argument(
@@ -86,7 +89,7 @@ def _wait(predicate: Any, timeout_s: float, what: str) -> None:
 class _Stack:
     """create_app served by uvicorn on a free loopback port, in a thread."""
 
-    def __init__(self, data_dir: Path, ui: bool = True) -> None:
+    def __init__(self, data_dir: Path, ui: bool = True, cell: Path | None = None) -> None:
         import uvicorn
 
         from server.app import create_app
@@ -99,6 +102,7 @@ class _Stack:
             api_token="bench-ui-token-0123456789abcdef",
             log_level="warning",
             ui=ui,
+            cell=cell,
         )
         self.ui = ui
         self.app = create_app(settings)
@@ -219,7 +223,7 @@ def run(args: argparse.Namespace) -> int:
         sys.setswitchinterval(args.switch_interval)
     if args.baseline:
         with tempfile.TemporaryDirectory(prefix="replica-bench-ui-") as tmp:
-            with _Stack(Path(tmp), ui=False) as svc:
+            with _Stack(Path(tmp), ui=False, cell=args.cell) as svc:
                 svc.teleop.set_primary_target(CENTRE_M.tolist(), DOWN_WXYZ)
                 svc.teleop.engage()
                 with _Driver(svc.teleop, args.radius):
@@ -227,7 +231,10 @@ def run(args: argparse.Namespace) -> int:
                     results.append({"browsers": "no UI", **_measure(svc, args.seconds)})
                 svc.teleop.disengage()
             print(f"bench ui: no UI: {results[-1]['ticks_per_s']:.1f} ticks/s", flush=True)
-    with tempfile.TemporaryDirectory(prefix="replica-bench-ui-") as tmp, _Stack(Path(tmp)) as svc:
+    with (
+        tempfile.TemporaryDirectory(prefix="replica-bench-ui-") as tmp,
+        _Stack(Path(tmp), cell=args.cell) as svc,
+    ):
         svc.teleop.set_primary_target(CENTRE_M.tolist(), DOWN_WXYZ)
         svc.teleop.engage()
         with _Driver(svc.teleop, args.radius):

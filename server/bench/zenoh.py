@@ -19,6 +19,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -33,7 +34,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add("--duration", type=float, default=60.0, help="measured seconds (default 60)")
     add("--warmup", type=float, default=1.0, help="unmeasured seconds first (default 1)")
     add("--rate-hz", type=float, default=500.0, help="command rate per arm [Hz] (default 500)")
-    add("--robots", default="left_arm,right_arm", help="comma-separated arms (default both)")
+    add("--cell", type=Path, default=None, metavar="FILE", help="cell file (default: the paper's)")
+    add("--robots", default=None, help="comma-separated arms (default: every arm of the cell)")
     add("--fixed-rate", action="store_true", help="robot-sim ticks on its clock only")
     add_output_arguments(parser)
 
@@ -46,12 +48,19 @@ def free_port() -> int:
 
 @contextlib.contextmanager
 def robot_sim_process(
-    endpoint: str, robots: str, *, extra: tuple[str, ...] = (), ready_timeout_s: float = 60.0
+    endpoint: str,
+    robots: str,
+    *,
+    extra: tuple[str, ...] = (),
+    ready_timeout_s: float = 60.0,
+    cell: Path | None = None,
 ) -> Iterator[subprocess.Popen[str]]:
     """`replica robot-sim` listening on `endpoint`, ready when yielded; always terminated."""
     from server.errors import ServerError
 
     cmd = [sys.executable, "-m", "server.cli", "robot-sim", "--robots", robots]
+    if cell is not None:
+        cmd += ["--cell", str(cell)]
     cmd += ["--zenoh-listen", endpoint, *extra]
     proc = subprocess.Popen(
         cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ)
@@ -100,6 +109,7 @@ def measure(
     warmup_s: float,
     rate_hz: float,
     sim_pid: int,
+    cell: Any = None,
 ) -> dict[str, Any]:
     """Drive `robots` over Zenoh against the robot-sim at `endpoint`; the bench's results."""
     import psutil
@@ -109,7 +119,8 @@ def measure(
     from sim.zenoh_backend import ZenohBackend
     from sim.zenoh_session import ZenohConfig, ros_key
 
-    backend = ZenohBackend(robots, ZenohConfig(connect=(endpoint,)))
+    config = ZenohConfig(connect=(endpoint,))
+    backend = ZenohBackend(robots, config if cell is None else config.for_cell(cell))
     try:
         if not backend.wait_for_states(10.0):
             raise ServerError(f"bench zenoh: no joint states from robot-sim at {endpoint}")
@@ -213,10 +224,16 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.duration > 0 or not args.rate_hz > 0 or args.warmup < 0:
         raise SettingsError("--duration and --rate-hz must be > 0, --warmup >= 0")
-    robots = tuple(r.strip() for r in args.robots.split(",") if r.strip())
+    from sim.cell_file import load_cell
+
+    cell = load_cell(args.cell)
+    if args.robots is None:
+        robots = cell.names
+    else:
+        robots = tuple(r.strip() for r in args.robots.split(",") if r.strip())
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     extra = ("--fixed-rate",) if args.fixed_rate else ()
-    with robot_sim_process(endpoint, ",".join(robots), extra=extra) as proc:
+    with robot_sim_process(endpoint, ",".join(robots), extra=extra, cell=args.cell) as proc:
         res = measure(
             endpoint,
             robots,
@@ -224,6 +241,7 @@ def run(args: argparse.Namespace) -> int:
             warmup_s=args.warmup,
             rate_hz=args.rate_hz,
             sim_pid=proc.pid,
+            cell=cell,
         )
     res["robot_sim_tick"] = "fixed" if args.fixed_rate else "on-command"
     rows = [

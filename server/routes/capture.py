@@ -232,14 +232,12 @@ def _twin_frames(
     """Render the twin's cameras with the arms where the loop has them (home without one)."""
     from sim.capture import TwinCapture
 
-    # Keyed by the runtime's cell object (None: no loop, the paper's cell).
+    # Keyed by the runtime's cell object (the settings' cell, with or without a loop).
     key = svc.runtime.cell
     with _TWINS_LOCK:
         entry = _TWINS.get(id(key))
         if entry is None or entry[0] is not key:
-            from sim import paper_cell
-
-            entry = (key, TwinCapture(key if key is not None else paper_cell()))
+            entry = (key, TwinCapture(key))
             _TWINS[id(key)] = entry
     twin = entry[1]
     joints = None
