@@ -72,3 +72,25 @@ def test_machine_floor_runs_the_loops_schedule():
 def test_replicate_bench_refuses_a_bad_floor_duration(capsys):
     assert main(["bench", "replicate", "--floor-s", "-1"]) == 2
     assert "--floor-s" in capsys.readouterr().err
+
+
+def test_followers_bench_scores_every_follower_and_times_the_parts(tmp_path, capsys):
+    out = tmp_path / "f.json"
+    args = (
+        "bench replicate --fast --followers 2 --methods tadiff --move-s 2 --dwell-s 2 --targets 1"
+    )
+    assert main([*args.split(), "--json", str(out)]) == 0
+    assert "1+2" in capsys.readouterr().out
+    size = json.loads(out.read_text())["followers"]["2"]
+    assert size["arms"] == 3
+    assert set(size["settled_error_max_mm"]) == {"follower_1", "follower_2"}
+    # Each follower settles on its own keypoint (its own map, its own place and rotation).
+    assert size["worst_settled_error_mm"] < 5.0
+    parts = size["profile_ms_per_tick"]
+    assert {"ik_solve", "twin_step", "maps", "publish", "loop_rest"} <= set(parts)
+    assert all(v >= 0 for k, v in parts.items() if k != "loop_rest")
+
+
+def test_followers_bench_refuses_bad_counts(capsys):
+    assert main(["bench", "replicate", "--followers", "0,16"]) == 2
+    assert "--followers: need comma-separated counts in 1..15" in capsys.readouterr().err
