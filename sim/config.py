@@ -79,8 +79,8 @@ DEFAULT_BOX_HI_M: tuple[float, float, float] = (1.0, 0.8, 1.45)
 # Arm models the twin ships (airo-models URDFs): reach from the shoulder to the flange [m] and
 # the height of the shoulder above the base [m].
 BUILTIN_MODELS: dict[str, dict[str, float]] = {
-    "ur5e": {"reach_m": 0.85, "shoulder_m": 0.163},
-    "ur3e": {"reach_m": 0.50, "shoulder_m": 0.152},
+    "ur5e": {"reach_m": 0.85, "shoulder_m": 0.1625},
+    "ur3e": {"reach_m": 0.50, "shoulder_m": 0.15185},
 }
 GRIPPERS: tuple[str, ...] = ("robotiq_2f_85", "none")
 
