@@ -54,6 +54,9 @@ def _tracking(stack, target: np.ndarray, tol_m: float) -> bool:
 
 def test_three_arms_drawn_two_follower_panels_both_follow(three, tab):
     stack, page = three, tab
+    # Three arms' meshes keep a software-rendered browser busy for long stretches on a shared
+    # machine (a 30 s click timeout was seen during the full suite): wait longer.
+    page.set_default_timeout(120_000)
     ui = stack.ui
     # Every arm of the cell is drawn: visual geoms of each arm's links in the UI's meshes.
     model = ui._model
