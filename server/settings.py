@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field, field_validator, model_validator
+from pydantic import BaseModel, Field, create_model, field_validator, model_validator
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
@@ -19,26 +19,50 @@ from pydantic_settings import (
     TomlConfigSettingsSource,
 )
 
+# The loop settings a user may give: name -> (bounds, description). Their types and defaults
+# are `sim.LoopConfig`'s, declared once there (the box default once in `sim.config`);
+# `LoopSettings` is built from both, so the two cannot drift apart.
+_LOOP_SETTINGS: dict[str, tuple[dict[str, float], str]] = {
+    "rate_hz": ({"gt": 0, "le": 2000}, "Control loop rate [Hz]."),
+    "kp": ({"gt": 0}, "Proportional gain of x_dot = kp (x - x_bar) [1/s]."),
+    "feedforward": ({}, "Add J_Phi(p) v_primary to follower commands."),
+    "max_speed_mps": ({"gt": 0}, "Follower Cartesian speed limit [m/s]."),
+    "max_joint_speed_rps": ({"gt": 0}, "Joint speed limit [rad/s]."),
+    "watchdog_timeout_s": ({"gt": 0}, "Primary target timeout [s]."),
+    "blend_s": ({"ge": 0}, "Map switch blend time [s]."),
+    "max_gradient": ({"gt": 0}, "Map admission: largest allowed max gradient over the box."),
+    "workspace_lo_m": (
+        {},
+        "Lower corner of the workspace box of arms whose cell entry names none [m].",
+    ),
+    "workspace_hi_m": (
+        {},
+        "Upper corner of the workspace box of arms whose cell entry names none [m].",
+    ),
+}
 
-class LoopSettings(BaseModel):
-    """Control loop and safety (see sim/); env: `REPLICA_CONTROL__RATE_HZ=250`."""
 
-    rate_hz: float = Field(500.0, gt=0, le=2000, description="Control loop rate [Hz].")
-    kp: float = Field(2.0, gt=0, description="Proportional gain of x_dot = kp (x - x_bar) [1/s].")
-    feedforward: bool = Field(True, description="Add J_Phi(p) v_primary to follower commands.")
-    max_speed_mps: float = Field(0.25, gt=0, description="Follower Cartesian speed limit [m/s].")
-    max_joint_speed_rps: float = Field(1.0, gt=0, description="Joint speed limit [rad/s].")
-    watchdog_timeout_s: float = Field(0.2, gt=0, description="Primary target timeout [s].")
-    blend_s: float = Field(1.0, ge=0, description="Map switch blend time [s].")
-    max_gradient: float = Field(
-        50.0, gt=0, description="Map admission: largest allowed max gradient over the box."
+def _loop_settings_model() -> type[BaseModel]:
+    import typing
+    from dataclasses import fields
+
+    from sim.loop_config import LoopConfig
+
+    hints = typing.get_type_hints(LoopConfig)
+    defaults = {f.name: f.default for f in fields(LoopConfig)}
+    spec: dict[str, Any] = {
+        name: (hints[name], Field(defaults[name], description=text, **bounds))  # type: ignore[arg-type]
+        for name, (bounds, text) in _LOOP_SETTINGS.items()
+    }
+    return create_model(  # type: ignore[call-overload, no-any-return]
+        "LoopSettings",
+        __doc__="Control loop and safety (see sim/); env: `REPLICA_CONTROL__RATE_HZ=250`.",
+        __module__=__name__,
+        **spec,
     )
-    workspace_lo_m: tuple[float, float, float] = Field(
-        (0.2, -0.2, 0.85), description="Lower corner of every workspace box [m], workspace frame."
-    )
-    workspace_hi_m: tuple[float, float, float] = Field(
-        (1.0, 0.8, 1.45), description="Upper corner of every workspace box [m], workspace frame."
-    )
+
+
+LoopSettings = _loop_settings_model()
 
 
 class ZenohSettings(BaseModel):
@@ -76,6 +100,11 @@ class Settings(BaseSettings):
     config: Path | None = Field(None, description="TOML settings file.")
     ui: bool = Field(True, description="Start the Viser operator UI.")
     loop: bool = Field(True, description="Start the control loop with the robot backend.")
+    cell: Path | dict[str, Any] | None = Field(
+        None,
+        description="Cell file (TOML: arms, models, poses, namespaces, boxes), or a [cell] "
+        "table in the --config file; none: the paper's two-arm cell.",
+    )
     backend: Literal["mujoco", "zenoh"] = Field("mujoco", description="Robot backend.")
     api_token: str | None = Field(
         None, description="Bearer token for /api/v1; generated and stored when unset."
@@ -95,9 +124,6 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(1 << 20, gt=0, description="Largest accepted request body.")
     demo: bool = Field(True, description="Preload the paper's Experiment 1 cell on first start.")
     default_method: str = Field("auto", description="Method used when a fit names none.")
-    primary_robot: str = Field(
-        "left_arm", description="Robot the operator drives when no cell names one (--no-loop)."
-    )
     fit_workers: int = Field(1, ge=1, le=16, description="Map fits that may run at once.")
     fit_in_process: bool = Field(
         True, description="Fit maps in worker processes, keeping the API and loop responsive."
@@ -110,7 +136,7 @@ class Settings(BaseSettings):
     )
     menagerie_dir: Path | None = Field(None, description="MuJoCo Menagerie folder (optional).")
     log_level: Literal["debug", "info", "warning", "error"] = "info"
-    control: LoopSettings = Field(default_factory=LoopSettings)
+    control: LoopSettings = Field(default_factory=LoopSettings)  # type: ignore[valid-type]
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
 
     @field_validator("api_token")
@@ -158,6 +184,19 @@ def _config_path(init_settings: PydanticBaseSettingsSource) -> Path | None:
     explicit = init_settings().get("config")
     raw = explicit if explicit is not None else os.environ.get("REPLICA_CONFIG")
     return Path(raw) if raw else None
+
+
+def cell_of(settings: Settings, *, check: bool = True) -> Any:
+    """The `sim.CellConfig` the settings name (checked against its models in MuJoCo when
+    `check`); raises `sim.CellFileError` (a ReplicaError: `replica serve` exits 2)."""
+    from sim.cell_file import cell_from_table, check_cell, load_cell
+
+    if isinstance(settings.cell, dict):
+        cell = cell_from_table(settings.cell, "[cell] table of the settings")
+        if check:
+            check_cell(cell, "[cell] table of the settings")
+        return cell
+    return load_cell(settings.cell, check=check)
 
 
 def load_settings(**overrides: Any) -> Settings:

@@ -30,16 +30,17 @@ from web.access import TabAccess
 from web.config import UIConfig
 from web.control import ControlArbiter, ControlState
 from web.errors import UIError
-from web.lattice import Lattice, warped_lattice
+from web.follower_maps import FollowerMaps
+from web.lattice import Lattice
 from web.meshes import CellMeshes, cell_meshes
 from web.ports import ActiveMap, MapPort, TeleopPort
 from web.posing import CellPoser, invert, transform_points, transform_wxyz
+from web.scene_view import KEYPOINT_COLOURS, SceneView, all_finite, keypoint_colour
 from web.status import control_markdown, loop_state, report_markdown, status_markdown
 from web.widgets import (
     WidgetStates,
     label_of,
     method_choices,
-    method_from_label,
     widget_states,
 )
 
@@ -51,16 +52,8 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-KEYPOINT_COLOURS: dict[str, tuple[int, int, int]] = {
-    "red": (220, 40, 40),
-    "blue": (40, 90, 230),
-    "green": (40, 180, 60),
-    "yellow": (240, 210, 30),
-}
-"""The paper's keypoint colours; keypoints whose name carries none get them in this order."""
-
-POSE_EPS = 1e-5
-"""Pose changes below this [m] / [quaternion units] are not sent to the browsers."""
+# The scene's colour helpers stay importable from here.
+__all__ = ["KEYPOINT_COLOURS", "OperatorUI", "UIStats", "keypoint_colour"]
 
 NUDGES: dict[str, tuple[float, float, float]] = {
     "-x": (-1, 0, 0),
@@ -70,15 +63,6 @@ NUDGES: dict[str, tuple[float, float, float]] = {
     "-z": (0, 0, -1),
     "+z": (0, 0, 1),
 }
-
-
-def keypoint_colour(name: str, index: int) -> tuple[int, int, int]:
-    lowered = name.lower()
-    for word, rgb in KEYPOINT_COLOURS.items():
-        if word in lowered:
-            return rgb
-    palette = list(KEYPOINT_COLOURS.values())
-    return palette[index % len(palette)]
 
 
 @dataclass
@@ -124,7 +108,7 @@ class _Panel:
     shown: WidgetStates | None = None
 
 
-class OperatorUI:
+class OperatorUI(SceneView, FollowerMaps):
     """The operator UI for one cell.
 
     config: where to serve and how to draw; cell: the `sim.CellConfig` being driven;
@@ -256,86 +240,6 @@ class OperatorUI:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
-
-    # ----------------------------------------------------------------- scene
-
-    def _build_scene(self) -> None:
-        server = self.server
-        assert self._meshes is not None and self._poser is not None
-        server.gui.configure_theme(control_width="large", dark_mode=False)
-        server.scene.set_up_direction("+z")
-        # Shadows cost a software-rendered (headless, GPU-less) browser most of its frame.
-        server.scene.configure_default_lights(enabled=True, cast_shadow=False)
-        centre = _cell_centre(self.cell, self._T_world_ws)
-        server.initial_camera.look_at = tuple(centre)
-        server.initial_camera.position = tuple(centre + np.array([1.5, -1.1, 0.75]))
-        poses = self._poser.pose({})
-        for key, asset in self._meshes.assets.items():
-            pose = poses[key]
-            self._asset_nodes[key] = server.scene.add_batched_meshes_simple(
-                f"/cell/{_node_name(key)}",
-                vertices=asset.vertices,
-                faces=asset.faces,
-                batched_wxyzs=pose.wxyz,
-                batched_positions=pose.positions,
-                batched_colors=asset.rgb,
-                opacity=None if asset.opacity >= 1.0 else asset.opacity,
-                lod="off",
-                cast_shadow=False,
-                receive_shadow=False,
-            )
-            if all(g.static for g in self._meshes.geoms if g.asset == key):
-                self._static_posed.add(key)
-        for plane in self._meshes.planes:
-            pos, wxyz = self._poser.geom_pose(plane.geom_id)
-            hx, hy = plane.half_size_m
-            server.scene.add_grid(
-                f"/cell/planes/{_node_name(plane.name)}",
-                width=2 * hx,
-                height=2 * hy,
-                cell_size=0.25,
-                plane="xy",
-                position=pos,
-                wxyz=wxyz,
-            )
-        for arm in self.cell.arms:
-            T = self._T_world_ws[arm.name]
-            for i, (name, point) in enumerate(arm.keypoints.items()):
-                p = transform_points(T, np.asarray(point, dtype=float))
-                rgb = keypoint_colour(name, i)
-                # Larger than the twin's target block and translucent, so both show.
-                server.scene.add_icosphere(
-                    f"/keypoints/{arm.name}/{name}",
-                    radius=0.03,
-                    color=rgb,
-                    opacity=0.55,
-                    position=p,
-                    subdivisions=2,
-                )
-                server.scene.add_label(
-                    f"/keypoints/{arm.name}/{name}/label",
-                    f"{arm.name}: {name}",
-                    position=(0.0, 0.0, 0.03),
-                    font_screen_scale=0.8,
-                )
-        self._primary_frame = server.scene.add_frame(
-            "/primary/target", axes_length=0.08, axes_radius=0.004, origin_radius=0.008
-        )
-        for follower in self.cell.followers:
-            frame = server.scene.add_frame(
-                f"/followers/{follower.name}/target",
-                axes_length=0.08,
-                axes_radius=0.004,
-                origin_radius=0.008,
-            )
-            line = server.scene.add_line_segments(
-                f"/followers/{follower.name}/error",
-                points=np.zeros((1, 2, 3), dtype=np.float32),
-                colors=(250, 120, 200),
-                thickness=2.0,
-                thickness_units="screen",
-            )
-            self._follower_nodes[follower.name] = (frame, line)
 
     # ----------------------------------------------------------------- clients
 
@@ -495,11 +399,13 @@ class OperatorUI:
             target = None
         if target is not None:
             p, q = np.asarray(target[0], float), np.asarray(target[1], float)
-            if _finite(p) and _finite(q):
+            if all_finite(p) and all_finite(q):
                 return p, q
         snap = self._snapshot
         robot = None if snap is None else snap.robots.get(self.cell.primary.name)
-        if robot is None or not _finite(robot.actual_position) or not _finite(robot.actual_wxyz):
+        if robot is None or not (
+            all_finite(robot.actual_position) and all_finite(robot.actual_wxyz)
+        ):
             return None
         return np.asarray(robot.actual_position, float), np.asarray(robot.actual_wxyz, float)
 
@@ -590,166 +496,10 @@ class OperatorUI:
             panel.last_notice_s = now
             self._notify(panel.client.client_id, "target refused", message)
 
-    # ----------------------------------------------------------------- maps
-
-    def _method_picked(self, cid: int, follower: str, event: Any) -> None:
-        if event.client_id is None or self.maps is None:
-            return
-        label = event.target.value
-        try:
-            method = method_from_label(label, self._choices)
-        except KeyError:
-            return
-        active = self._active.get(follower)
-        if active is not None and active.method == method:
-            return
-        if not self.control.may_command(cid):
-            self._notify(cid, "method refused", "Take control first: another tab drives.")
-            self._show_map(follower)
-            return
-        if follower in self._fitting:
-            self._notify(cid, "method refused", f"A {self._fitting[follower]} fit is running.")
-            self._show_map(follower)
-            return
-        self._fitting[follower] = label
-        self._show_map(follower)
-        self._refresh_now()
-        assert self._worker is not None
-        self._worker.submit(self._refit, cid, follower, method)
-
-    def _refit(self, cid: int, follower: str, method: str) -> None:
-        assert self.maps is not None
-        try:
-            active = self.maps.refit(follower, method)
-        except ReplicaError as exc:
-            self._notify(cid, f"{label_of(method)} refused", str(exc))
-        except Exception as exc:
-            log.exception("ui: refit of %s failed", follower)
-            self._notify(cid, f"{label_of(method)} failed", f"{type(exc).__name__}: {exc}")
-        else:
-            self._active[follower] = active
-            self._map_ids[follower] = active.map_id
-            self.access.record(cid, f"refit {follower} {method} map={active.map_id}")
-        finally:
-            self._fitting.pop(follower, None)
-        self._show_map(follower)
-        self._refresh_now()
-
-    def _show_map(self, follower: str) -> None:
-        """Show the follower's active map (dropdown, report, lattice) in every tab."""
-        active = self._active.get(follower)
-        fitting = self._fitting.get(follower)
-        text = report_markdown(active)
-        if fitting is not None:
-            text = f"_Fitting {fitting}…_  \n" + text
-        with self._lock:
-            panels = list(self._panels.values())
-        for panel in panels:
-            dropdown = panel.methods.get(follower)
-            if dropdown is not None and active is not None and fitting is None:
-                label = label_of(active.method)
-                if label not in dropdown.options:
-                    dropdown.options = (*dropdown.options, label)
-                dropdown.value = label
-            report = panel.reports.get(follower)
-            if report is not None:
-                report.content = text
-            box = panel.lattice_boxes.get(follower)
-            if box is not None and box.value:
-                self._lattice_toggled(panel.client.client_id, follower, True)
-
-    def _lattice_toggled(self, cid: int, follower: str, on: bool) -> None:
-        panel = self._panels.get(cid)
-        if panel is None:
-            return
-        old = panel.lattices.pop(follower, None)
-        if old is not None:
-            old.remove()
-        if not on:
-            return
-        active = self._active.get(follower)
-        if active is None:
-            self._notify(cid, "no lattice", f"Follower {follower} has no map yet.", error=False)
-            return
-        key = (follower, id(active.map))
-        lattice = self._lattice_cache.get(key)
-        if lattice is None:
-            job = self._lattice_jobs.get(key)
-            if job is None and self._worker is not None:
-                job = self._worker.submit(self._compute_lattice, active)
-                self._lattice_jobs[key] = job
-            if job is not None:
-                job.add_done_callback(lambda _f: self._lattice_ready(cid, follower))
-            return
-        self._draw_lattice(panel, follower, lattice)
-
-    def _compute_lattice(self, active: ActiveMap) -> Lattice:
-        key = (active.follower, id(active.map))
-        try:
-            lattice = warped_lattice(
-                active.map,
-                self.config.workspace_lo_m,
-                self.config.workspace_hi_m,
-                self.config.lattice_spacing_m,
-                subdivisions=self.config.lattice_subdivisions,
-                gradient_cap=self.config.gradient_cap,
-            )
-            self._lattice_cache[key] = lattice
-            return lattice
-        finally:
-            self._lattice_jobs.pop(key, None)
-
-    def _lattice_ready(self, cid: int, follower: str) -> None:
-        panel = self._panels.get(cid)
-        if panel is None:
-            return
-        box = panel.lattice_boxes.get(follower)
-        active = self._active.get(follower)
-        if box is None or not box.value or active is None:
-            return
-        lattice = self._lattice_cache.get((follower, id(active.map)))
-        if lattice is None:
-            self._notify(cid, "lattice failed", f"Could not draw the map of {follower}.")
-            return
-        self._draw_lattice(panel, follower, lattice)
-
-    def _draw_lattice(self, panel: _Panel, follower: str, lattice: Lattice) -> None:
-        old = panel.lattices.pop(follower, None)
-        if old is not None:
-            old.remove()
-        T = self._T_world_ws[follower]
-        points = transform_points(T, lattice.segments).astype(np.float32)
-        panel.lattices[follower] = panel.client.scene.add_line_segments(
-            f"/followers/{follower}/lattice",
-            points=points,
-            colors=lattice.colors,
-            thickness=1.5,
-            thickness_units="screen",
-        )
-
-    def lattice(self, follower: str) -> Lattice | None:
-        """The cached lattice of the follower's active map (None until computed)."""
-        active = self._active.get(follower)
-        if active is None:
-            return None
-        return self._lattice_cache.get((follower, id(active.map)))
-
-    def active_map(self, follower: str) -> ActiveMap | None:
-        return self._active.get(follower)
-
     def gizmo(self, client_id: int) -> Any:
         """The transform gizmo shown to tab `client_id` (None for an unknown tab)."""
         panel = self._panels.get(client_id)
         return None if panel is None else panel.gizmo
-
-    def lattice_shown(self, client_id: int, follower: str) -> bool:
-        """Whether tab `client_id` currently draws the follower's warped lattice."""
-        panel = self._panels.get(client_id)
-        return panel is not None and follower in panel.lattices
-
-    def fitting(self) -> dict[str, str]:
-        """follower -> label of the method being fitted, for fits in progress."""
-        return dict(self._fitting)
 
     # ----------------------------------------------------------------- posing
 
@@ -786,109 +536,6 @@ class OperatorUI:
                 next_t = time.monotonic()
                 delay = 0.0
             self._stop.wait(max(0.0, delay))
-
-    def _pose(self, snap: Any) -> None:
-        server = self._server
-        if server is None or self._poser is None:
-            return
-        joints = {
-            name: np.asarray(robot.joint_positions, dtype=float)
-            for name, robot in snap.robots.items()
-            if robot.joint_positions is not None
-        }
-        pause = getattr(self.teleop, "yield_to_loop", None) or _no_pause
-        pause()
-        poses = self._poser.pose(joints)
-        with server.atomic():
-            for key, node in self._asset_nodes.items():
-                if key in self._static_posed:
-                    continue
-                pause()  # one node at a time between the loop's ticks (~50 us each)
-                pose = poses[key]
-                last = self._pushed.get(key)
-                # A resting twin still jitters by ~1e-9: re-sending it would make every
-                # browser re-render 30 times a second for nothing.
-                if (
-                    last is not None
-                    and np.max(np.abs(last.positions - pose.positions)) < POSE_EPS
-                    and np.max(np.abs(last.wxyz - pose.wxyz)) < POSE_EPS
-                ):
-                    continue
-                self._pushed[key] = pose
-                node.batched_positions = pose.positions
-                node.batched_wxyzs = pose.wxyz
-            pause()
-            primary = snap.robots.get(self.cell.primary.name)
-            T = self._T_world_ws[self.cell.primary.name]
-            if primary is not None and _finite(primary.target_position):
-                self._primary_frame.visible = True
-                self._primary_frame.position = transform_points(T, primary.target_position)
-                if _finite(primary.target_wxyz):
-                    self._primary_frame.wxyz = transform_wxyz(T, primary.target_wxyz)
-            else:
-                self._primary_frame.visible = False
-            current = self._current_target()
-            if current is not None:
-                self._sync_gizmos(transform_points(T, current[0]), transform_wxyz(T, current[1]))
-            for name, (frame, line) in self._follower_nodes.items():
-                pause()
-                robot = snap.robots.get(name)
-                if robot is None or not _finite(robot.target_position):
-                    frame.visible = line.visible = False
-                    continue
-                frame.visible = True
-                T = self._T_world_ws[name]
-                target = transform_points(T, np.asarray(robot.target_position, float))
-                frame.position = target
-                if _finite(robot.target_wxyz):
-                    frame.wxyz = transform_wxyz(T, np.asarray(robot.target_wxyz, float))
-                if not _finite(robot.actual_position):
-                    line.visible = False
-                    continue
-                actual = transform_points(T, np.asarray(robot.actual_position, float))
-                # Rounded to 0.1 mm so a resting twin sends nothing.
-                line.points = np.round(np.stack([target, actual])[None], 4).astype(np.float32)
-                line.visible = True
-
-    def _sync_gizmos(self, p: np.ndarray, q: np.ndarray) -> None:
-        pose = (tuple(np.round(p, 6)), tuple(np.round(q, 6)))
-        with self._lock:
-            panels = list(self._panels.values())
-        for panel in panels:
-            if panel.gizmo is None or panel.dragging or panel.gizmo_pose == pose:
-                continue
-            panel.gizmo.position = p
-            panel.gizmo.wxyz = q
-            panel.gizmo_pose = pose
-
-    def _watch_maps(self, snap: Any) -> None:
-        """Pick up map switches made elsewhere (REST) from the snapshot's map ids."""
-        if self.maps is None or snap is None or self._worker is None:
-            return
-        for follower in self.cell.followers:
-            robot = snap.robots.get(follower.name)
-            if robot is None or follower.name in self._fitting:
-                continue
-            map_id = getattr(robot, "map_id", None)
-            if map_id != self._map_ids.get(follower.name, object()):
-                self._map_ids[follower.name] = map_id
-                self._worker.submit(self._reload_map, follower.name)
-
-    def _reload_map(self, follower: str) -> None:
-        assert self.maps is not None
-        active = self._call_quietly(lambda: self.maps.active(follower))  # type: ignore[union-attr]
-        current = self._active.get(follower)
-        if active is None and current is None:
-            return
-        if (
-            active is not None
-            and current is not None
-            and active.map_id == current.map_id
-            and active.map is current.map
-        ):
-            return
-        self._active[follower] = active
-        self._show_map(follower)
 
     def _call_quietly(self, fn: Any) -> Any:
         try:
@@ -961,27 +608,3 @@ class OperatorUI:
                 shown = np.asarray(panel.target.value, dtype=float)
                 if not np.allclose(shown, current[0], atol=5e-4):
                     panel.target.value = tuple(float(v) for v in np.round(current[0], 4))
-
-
-def _no_pause() -> None:
-    return None
-
-
-def _finite(a: Any) -> bool:
-    return a is not None and bool(np.all(np.isfinite(np.asarray(a, dtype=float))))
-
-
-def _cell_centre(cell: Any, T_world_ws: dict[str, np.ndarray]) -> np.ndarray:
-    """Mean of every keypoint in the world (the arms' bases when there are none)."""
-    points = [
-        transform_points(T_world_ws[arm.name], np.asarray(p, dtype=float))
-        for arm in cell.arms
-        for p in arm.keypoints.values()
-    ]
-    if not points:
-        points = [np.asarray(arm.T_world_base)[:3, 3] + (0.4, 0.0, 0.3) for arm in cell.arms]
-    return np.mean(points, axis=0)
-
-
-def _node_name(key: str) -> str:
-    return "".join(c if c.isalnum() else "_" for c in key)

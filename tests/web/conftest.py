@@ -75,15 +75,16 @@ class Stack:
         wait_for(lambda: not self.snapshot().estop, 5, "the loop to reset")
 
 
-@pytest.fixture(scope="package")
-def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+@contextlib.contextmanager
+def running_stack(data_dir: Path, **settings: Any) -> Iterator[Stack]:
+    """A replica stack on free loopback ports (settings beyond the tests' defaults given)."""
     import uvicorn
 
     from server.app import create_app
     from server.settings import load_settings
 
-    settings = load_settings(
-        data_dir=tmp_path_factory.mktemp("replica-ui"),
+    options = dict(
+        data_dir=data_dir,
         port=0,
         ui_port=0,
         api_token=TOKEN,
@@ -92,7 +93,8 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         ui=True,
         log_level="warning",
     )
-    app = create_app(settings)
+    options.update(settings)
+    app = create_app(load_settings(**options))
     config = uvicorn.Config(
         app,
         host="127.0.0.1",
@@ -116,6 +118,12 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     finally:
         server.should_exit = True
         thread.join(timeout=30)
+
+
+@pytest.fixture(scope="package")
+def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    with running_stack(tmp_path_factory.mktemp("replica-ui")) as s:
+        yield s
 
 
 @pytest.fixture(scope="package")
