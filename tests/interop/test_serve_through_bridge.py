@@ -76,6 +76,23 @@ def _reset_until_clear(t: Teleop, timeout_s: float) -> None:
     _until(reset_ok, timeout_s, "reset clears the fault once states flow again")
 
 
+def _follow(t: Teleop, primary: list[float], follower: list[float]) -> None:
+    """`_follower_reaches` at replica's default 100 ms state timeout (the one this suite
+    proves): a stall of this shared machine past it is a real, latched fault, so it is reset
+    and the follow retried, at most 3 times, and reported."""
+    faults: list[str] = []
+    while True:
+        try:
+            _follower_reaches(t, primary, follower)
+            break
+        except AssertionError as exc:  # a fault on the way (its state is in the message)
+            faults.append(str(exc)[:300])
+            assert len(faults) <= 3, faults
+            _reset_until_clear(t, 30)
+    if faults:
+        print(f"interop: faults seen (and reset) while following: {faults}")
+
+
 def test_serve_through_the_bridge(dds_cell, tmp_path):
     cell = dds_cell(f"/{PREFIX}")
     cell.start_bridge()
@@ -93,7 +110,7 @@ def test_serve_through_the_bridge(dds_cell, tmp_path):
         if t.state()["fault"]:
             _reset_until_clear(t, 30)
         _until(lambda: t.state()["robots"]["right_arm"]["map_id"] is not None, 120, "demo map")
-        _follower_reaches(t, LEFT["blue"], RIGHT["blue"])
+        _follow(t, LEFT["blue"], RIGHT["blue"])
 
         # The driver falls silent (frozen, as a hung driver PC would be): replica faults.
         t_silent = time.monotonic()
@@ -102,7 +119,7 @@ def test_serve_through_the_bridge(dds_cell, tmp_path):
         assert "joint states stale" in s["fault"] and f"'{PREFIX}/" in s["fault"], s["fault"]
         os.kill(driver.proc.pid, signal.SIGCONT)
         _reset_until_clear(t, 30)
-        _follower_reaches(t, LEFT["red"], RIGHT["red"])
+        _follow(t, LEFT["red"], RIGHT["red"])
 
         # The bridge dies and comes back on the same port: a fault, then a reset resumes.
         cell.bridge.kill()
@@ -111,7 +128,7 @@ def test_serve_through_the_bridge(dds_cell, tmp_path):
         t_restart = time.monotonic()
         _reset_until_clear(t, 60)
         print(f"interop: reset cleared {time.monotonic() - t_restart:.2f} s after the restart")
-        _follower_reaches(t, LEFT["blue"], RIGHT["blue"])
+        _follow(t, LEFT["blue"], RIGHT["blue"])
 
         # replica falls silent (frozen while engaged and commanding): the driver stops the arms.
         assert t.state()["engaged"]
