@@ -49,6 +49,7 @@ NEEDS = {
     "get_token": Role.OBSERVER,
     "revoke_token": Role.OBSERVER,
     "list_audit": Role.ADMIN,
+    "get_cell": Role.OBSERVER,
 }
 
 
