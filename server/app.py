@@ -34,7 +34,12 @@ log = logging.getLogger(__name__)
 API_PREFIX = "/api/v1"
 # Owned by the capture work; included when present (an explicit list, not a scan).
 OPTIONAL_ROUTERS = ("server.routes.capture", "server.routes.cameras")
-ROUTERS = ("server.routes.workspaces", "server.routes.maps", "server.routes.teleop")
+ROUTERS = (
+    "server.routes.workspaces",
+    "server.routes.maps",
+    "server.routes.teleop",
+    "server.routes.recordings",
+)
 
 
 def build_services(settings: Settings) -> Services:
@@ -66,14 +71,18 @@ def build_services(settings: Settings) -> Services:
             max_gradient=settings.control.max_gradient,
         ),
     )
+    runtime = rt.Runtime()
+    from server.recording.wiring import build_recordings
+
     return Services(
         settings=settings,
         store=store,
         workspaces=workspaces,
         maps=maps,
         teleop=teleop,
-        runtime=rt.Runtime(),
+        runtime=runtime,
         token=token,
+        recordings=build_recordings(settings, store, maps, runtime),
     )
 
 
@@ -102,10 +111,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 load_demo(services)
             if settings.loop:
                 rt.start_loop(settings, services, services.runtime)
+            services.recordings.open()
             if settings.ui:
                 rt.start_ui(settings, services, services.runtime)
             yield
         finally:
+            services.recordings.close()
             rt.stop(services.runtime, services)
             fit_pool.shutdown()
             services.store.close()

@@ -79,6 +79,26 @@ MIGRATIONS: tuple[str, ...] = (
     """
     ALTER TABLE tag_maps ADD COLUMN offset_m TEXT NOT NULL DEFAULT '[0.0, 0.0, 0.0]';
     """,
+    # 3 (recording): the episode registry; the MCAP files live in data_dir/recordings.
+    """
+    CREATE TABLE recordings (
+        id INTEGER PRIMARY KEY AUTOINCREMENT,
+        name TEXT NOT NULL,
+        task TEXT NOT NULL,
+        robots TEXT NOT NULL,
+        status TEXT NOT NULL CHECK (status IN ('recording', 'stopped', 'kept', 'discarded')),
+        interrupted INTEGER NOT NULL DEFAULT 0,
+        file TEXT NOT NULL,
+        rate_hz REAL NOT NULL,
+        frames INTEGER NOT NULL DEFAULT 0,
+        dropped INTEGER NOT NULL DEFAULT 0,
+        bytes INTEGER NOT NULL DEFAULT 0,
+        duration_s REAL NOT NULL DEFAULT 0,
+        error TEXT,
+        started_at REAL NOT NULL,
+        stopped_at REAL
+    );
+    """,
 )
 
 SCHEMA_VERSION = len(MIGRATIONS)

@@ -43,7 +43,7 @@ class TeleopAdapter:
 
     def set_primary_target(self, position: np.ndarray, wxyz: np.ndarray) -> None:
         self._services.teleop.set_primary_target(
-            [float(v) for v in position], [float(v) for v in wxyz]
+            [float(v) for v in position], [float(v) for v in wxyz], source="ui"
         )
 
     def operator_target(self) -> tuple[np.ndarray, np.ndarray] | None:

@@ -100,6 +100,7 @@ class _Arm:
     map_blend: _Blend | None = None
     engage_blend: _Blend | None = None
     gripper_cmd: float | None = None
+    gripper_last: float = float("nan")
     last_cmd: np.ndarray = field(default_factory=lambda: np.zeros(6))
     fault: str | None = None
 
@@ -216,6 +217,8 @@ class ControlLoop:
         self._target_w_raw = np.zeros(3)
         self._target_interval_s = 0.0
         self._target_stamp = -np.inf
+        self._target_source: str | None = None
+        self._target_wall_s = float("nan")
         self._ref_p = np.zeros(3)
         self._ref_q = np.array([1.0, 0.0, 0.0, 0.0])
         self._engaged = False
@@ -236,10 +239,11 @@ class ControlLoop:
         self._snapshot = self._initial_snapshot()
 
     # ---------------------------------------------------------------- operator inputs
-    def set_primary_target(self, position: Any, wxyz: Any) -> None:
+    def set_primary_target(self, position: Any, wxyz: Any, *, source: str | None = None) -> None:
         """The operator's target for the primary, in its workspace frame: position (3,) [m],
-        wxyz (4,). Raises TargetError for non-finite, non-unit, out-of-box or out-of-reach
-        poses (the previous target stays)."""
+        wxyz (4,); source: who sent it (shown in snapshots, e.g. "api", "ui"). Raises
+        TargetError for non-finite, non-unit, out-of-box or out-of-reach poses (the previous
+        target stays)."""
         # In a gap between ticks (see yield_to_ticks): targets stream in from other threads
         # (REST, the UI, a device) and must not hold the GIL when a tick is due.
         self.yield_to_ticks(clear_s=0.3e-3)
@@ -271,6 +275,7 @@ class ControlLoop:
                 self._ref_p, self._ref_q, self._target_stamp = p, q, stamp
             self._target_p, self._target_q = p, q
             self._target_t = self._t
+            self._target_source, self._target_wall_s = source, time.time()
 
     def engage(self) -> None:
         """Engage the clutch: every arm starts from where it is and blends to its target."""
@@ -401,6 +406,7 @@ class ControlLoop:
             raise SimError(f"closure: must lie in [0, 1], got {closure!r}")
         with self._lock:
             self._arms[robot].gripper_cmd = c
+            self._arms[robot].gripper_last = c
 
     def add_listener(self, callback: Any) -> None:
         """Call `callback(snapshot)` on the loop's thread after every tick (keep it short)."""
@@ -833,10 +839,17 @@ class ControlLoop:
                 gripper=float(st.gripper) if st is not None else float("nan"),
                 map_blend=1.0 if arm.map_blend is None else arm.map_blend.weight(self._t)[0],
                 tracking=bool(tracking),
+                joint_velocities=None if st is None else frozen_array(st.velocities),
+                command_velocities=None
+                if commands is None or robot not in commands
+                else frozen_array(commands[robot]),
+                gripper_command=arm.gripper_last,
             )
         with self._lock:
             engaged, estop, fault = self._engaged, self._estop, self._fault
             feedforward = self._feedforward
+            op_p, op_q = self._target_p, self._target_q
+            op_source, op_stamp = self._target_source, self._target_wall_s
         snap = LoopSnapshot(
             engaged=engaged,
             estop=estop,
@@ -854,6 +867,10 @@ class ControlLoop:
             last_tick_ms=self._last_tick_s * 1e3,
             running=self.running,
             feedforward=feedforward,
+            operator_position=None if op_p is None else frozen_array(op_p),
+            operator_wxyz=None if op_q is None else frozen_array(op_q),
+            operator_source=op_source,
+            operator_stamp_s=op_stamp,
         )
         self._snapshot = snap
         for callback in listeners:

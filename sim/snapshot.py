@@ -49,6 +49,12 @@ class RobotSnapshot:
     map_blend: float = 1.0
     """Progress of a map switch (1: the active map alone)."""
     tracking: bool = False
+    joint_velocities: np.ndarray | None = None
+    """(6,) measured joint velocities [rad/s], None if the state could not be read."""
+    command_velocities: np.ndarray | None = None
+    """(6,) joint velocities commanded this tick [rad/s] (None on a fault tick)."""
+    gripper_command: float = float("nan")
+    """Last gripper closure commanded in [0, 1] (NaN before the first command)."""
 
 
 @dataclass(frozen=True)
@@ -82,6 +88,13 @@ class LoopSnapshot:
     """Compute time of the previous tick [ms]."""
     running: bool = False
     feedforward: bool = True
+    operator_position: np.ndarray | None = None
+    """(3,) the operator's primary target as last received (before blends), or None."""
+    operator_wxyz: np.ndarray | None = None
+    operator_source: str | None = None
+    """Who set the operator's target (e.g. "api", "ui"), None before the first."""
+    operator_stamp_s: float = float("nan")
+    """time.time() when the operator's target was received (NaN before the first)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "robots", MappingProxyType(dict(self.robots)))

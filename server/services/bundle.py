@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from server.runtime import Runtime
 from server.services.maps import MapService
@@ -23,3 +24,4 @@ class Services:
     teleop: TeleopService
     runtime: Runtime
     token: str
+    recordings: Any = None  # server.recording.RecordingService

@@ -125,8 +125,9 @@ class TeleopService:
             return self._own_state()
 
     # commands ----------------------------------------------------------------------------
-    def set_primary_target(self, position: Any, wxyz: Any = None) -> Pose:
-        """Where the primary gripper should be, in the primary workspace frame."""
+    def set_primary_target(self, position: Any, wxyz: Any = None, *, source: str = "api") -> Pose:
+        """Where the primary gripper should be, in the primary workspace frame; source: who
+        sends it ("api", "ui", ...), recorded with the target."""
         pos = check_position(position, "position")
         quat = IDENTITY_WXYZ if wxyz is None else check_wxyz(wxyz, "wxyz")
         lo, hi = np.asarray(self.config.box_lo_m), np.asarray(self.config.box_hi_m)
@@ -142,7 +143,9 @@ class TeleopService:
                     "e-stop is active: reset before sending targets", code="estop_active"
                 )
             if self._loop is not None:
-                self._forward(self._loop.set_primary_target, np.asarray(pos), np.asarray(quat))
+                self._forward(
+                    self._loop.set_primary_target, np.asarray(pos), np.asarray(quat), source=source
+                )
             self._target = Pose(position=pos, wxyz=quat)
             return self._target
 
