@@ -1,4 +1,5 @@
-"""The `replica` command line: `serve`, `bench <suite>`, `robot-sim`.
+"""The `replica` command line: `serve`, `bench <suite>`, `robot-sim`, `record`, `export`,
+`replay`.
 
 Each command lives in its own module with `configure(parser)` and `run(args) -> int`, imported
 only when that command runs, so `replica --help` stays fast and light.
@@ -17,6 +18,9 @@ from mapping.errors import ReplicaError
 COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("server.commands.serve", "run the REST API, the operator UI and the control loop"),
     "robot-sim": ("server.commands.robot_sim", "simulate arms behind Zenoh (a robot-side peer)"),
+    "record": ("server.commands.record", "record an episode on a running server"),
+    "export": ("server.commands.export", "export recorded episodes (LeRobot v3)"),
+    "replay": ("server.commands.replay", "replay a recorded arm's path on the twin"),
 }
 
 # bench suite -> (module, one-line help)
@@ -27,6 +31,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "zenoh": ("server.bench.zenoh", "command-to-state round trip over Zenoh"),
     "capture": ("server.bench.capture", "AprilTag detection time and keypoint accuracy"),
     "ui": ("server.bench.ui", "control loop rate with browsers on the operator UI"),
+    "record": ("server.bench.record", "recording at 500 Hz with 1 + 3 arms: drops, misses, bytes"),
 }
 
 
