@@ -227,8 +227,11 @@ def start_ui(settings: Settings, services: Any) -> Any:
         import sim
 
         cell = sim.paper_cell()
+    from server.recording.ui_port import RecordAdapter
+
+    recorder = RecordAdapter(services.recordings) if services.recordings is not None else None
     ui = OperatorUI(
-        ui_config(settings), cell, TeleopAdapter(services), MapAdapter(services)
+        ui_config(settings), cell, TeleopAdapter(services), MapAdapter(services), recorder=recorder
     ).start()
     log.info("operator UI on %s", ui.url)
     return ui

@@ -33,6 +33,7 @@ from web.lattice import Lattice, warped_lattice
 from web.meshes import CellMeshes, cell_meshes
 from web.ports import ActiveMap, MapPort, TeleopPort
 from web.posing import CellPoser, invert, transform_points, transform_wxyz
+from web.record_panel import RecordPanel
 from web.status import control_markdown, loop_state, report_markdown, status_markdown
 from web.widgets import (
     WidgetStates,
@@ -139,8 +140,11 @@ class OperatorUI:
         maps: MapPort | None = None,
         *,
         model: mujoco.MjModel | None = None,
+        recorder: Any = None,
     ) -> None:
         self.config = config
+        # The record button (web/record_panel.py), when a `RecordPort` is given.
+        self.record_panel = RecordPanel(recorder, self._notify) if recorder is not None else None
         self.cell = cell
         self.teleop = teleop
         self.maps = maps
@@ -352,6 +356,8 @@ class OperatorUI:
         with self._lock:
             self._panels.pop(client.client_id, None)
         self.control.disconnect(client.client_id)
+        if self.record_panel is not None:
+            self.record_panel.forget(client.client_id)
 
     def _build_panel(self, panel: _Panel) -> None:
         client = panel.client
@@ -420,6 +426,8 @@ class OperatorUI:
             disable_rotations=True,
         )
         panel.gizmo.on_update(lambda e: self._gizmo_event(cid, e))
+        if self.record_panel is not None:
+            self.record_panel.build(client)
 
     def _on_control_change(self, state: ControlState) -> None:
         with self._lock:
@@ -898,6 +906,8 @@ class OperatorUI:
         text = status_markdown(snap) if snap is not None else "_waiting for the loop…_"
         for panel in panels:
             self._refresh_panel(panel, snap, status_text=text)
+        if self.record_panel is not None:
+            self.record_panel.refresh()
 
     def _refresh_panel(
         self, panel: _Panel, snap: Any, *, force: bool = False, status_text: str | None = None
