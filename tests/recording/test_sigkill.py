@@ -105,3 +105,33 @@ def test_sigkill_mid_episode_loses_at_most_a_second(tmp_path, kill_writer):
             for cid, n in summary.statistics.channel_message_counts.items()
         }
     assert counts["/loop"] == len(loop)
+
+
+def test_replica_record_cli_against_a_live_server(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    from tests.server.conftest import REPO, TOKEN
+
+    server = _server(tmp_path / "data")
+    try:
+        cmd = [sys.executable, "-m", "server.cli", "record", "--url", server.url]
+        cmd += ["--token", TOKEN, "--name", "cli-take", "--task", "wave", "--duration", "1.5"]
+        out = subprocess.run(
+            [*cmd, "--keep"], cwd=REPO, capture_output=True, text=True, timeout=120
+        )
+        assert out.returncode == 0, out.stderr
+        rec = json.loads(out.stdout.strip().splitlines()[-1])
+        assert rec["status"] == "kept" and rec["frames"] > 100 and rec["dropped"] == 0
+        bad = subprocess.run(
+            [*cmd[:-6], "--token", "wrong-token-0123456789", "--name", "x", "--duration", "1"],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert bad.returncode == 2
+        assert bad.stderr.strip().startswith("replica: error: server answered 401")
+    finally:
+        server.stop()
