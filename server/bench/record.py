@@ -114,7 +114,10 @@ def run(args: argparse.Namespace) -> int:
                 for r in range(args.rounds):
                     time.sleep(args.warmup)
                     rows.append({"round": r, "recording": "off", **_phase(loop, args.seconds)})
-                    print(f"bench record: round {r} off: {rows[-1]['miss_pct']:.3f} % missed")
+                    print(
+                        f"bench record: round {r} off: {rows[-1]['miss_pct']:.3f} % missed",
+                        flush=True,
+                    )
                     spare = spawn_writer()
                     time.sleep(args.warmup)
                     path = Path(tmp) / f"episode-{r}.mcap"
@@ -126,7 +129,9 @@ def run(args: argparse.Namespace) -> int:
                         attachments={"cell.json": cell_to_dict(cell)},
                         process=spare,
                     ).start()
+                    cpu0 = writer.process_cpu_s()
                     row = {"round": r, "recording": "on", **_phase(loop, args.seconds)}
+                    writer_cpu_s = writer.process_cpu_s() - cpu0
                     stats = writer.stop()
                     row.update(
                         frames=stats.frames,
@@ -134,12 +139,16 @@ def run(args: argparse.Namespace) -> int:
                         mcap_bytes=stats.bytes,
                         mcap_bytes_per_s=stats.bytes / max(stats.duration_s, 1e-9),
                         writer_error=stats.error,
+                        # the writer process's CPU per second of recording (1.0: one core)
+                        writer_cpu_share=writer_cpu_s / args.seconds,
                     )
                     rows.append(row)
                     last = path
                     print(
                         f"bench record: round {r} on: {row['miss_pct']:.3f} % missed, "
-                        f"{stats.dropped} dropped, {row['mcap_bytes_per_s'] / 1e3:.0f} kB/s"
+                        f"{stats.dropped} dropped, {row['mcap_bytes_per_s'] / 1e3:.0f} kB/s, "
+                        f"writer {row['writer_cpu_share']:.2f} of a core",
+                        flush=True,
                     )
         finally:
             loop.stop()
@@ -168,6 +177,7 @@ def run(args: argparse.Namespace) -> int:
         "miss_pct_delta": pct(on) - pct(off),
         "dropped": sum(r["dropped"] for r in on),
         "mcap_bytes_per_s": float(np.mean([r["mcap_bytes_per_s"] for r in on])),
+        "writer_cpu_share": float(np.mean([r["writer_cpu_share"] for r in on])),
         "export_s": export_s,
         "export_frames": exported.total_frames,
         "export_videos": bool(args.export_videos),

@@ -146,6 +146,10 @@ def _f(x: Any) -> float | None:
 def _vec(a: Any) -> list[float | None] | None:
     if a is None:
         return None
+    # The common case in C: a finite sum means every element is finite (our values are far
+    # below overflow); only then is the list written as it is.
+    if math.isfinite(sum(a)):
+        return a
     return [v if math.isfinite(v) else None for v in (float(x) for x in a)]
 
 
@@ -167,8 +171,12 @@ def _pose(position: Any, wxyz: Any) -> dict[str, Any] | None:
     }
 
 
+# One encoder for every message: json.dumps with options builds a new one per call.
+_ENCODE = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+
+
 def _dump(obj: dict[str, Any]) -> bytes:
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+    return _ENCODE(obj).encode()
 
 
 def pack(snap: Any, robots: tuple[str, ...]) -> tuple[Any, ...]:

@@ -215,6 +215,17 @@ class EpisodeWriter:
             error=self._error or self._result.get("error"),
         )
 
+    def process_cpu_s(self) -> float:
+        """CPU time the writer process used so far [s] (NaN once it ended)."""
+        import psutil
+
+        proc = self._proc
+        try:
+            t = psutil.Process(proc.pid).cpu_times() if proc is not None else None
+        except psutil.Error:
+            t = None
+        return float("nan") if t is None else float(t.user + t.system)
+
     @property
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
