@@ -35,8 +35,22 @@ def _ignore_signals() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+#: Nice value the writer asks for: above ordinary work (a busy machine must not starve it into
+#: dropping ticks), below the control loop's thread (-10), which it must never delay.
+WRITER_NICE = -5
+
+
+def _raise_priority() -> bool:
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, WRITER_NICE)
+    except (PermissionError, OSError):
+        return False  # needs root or CAP_SYS_NICE; the writer keeps the default
+    return True
+
+
 def main() -> int:
     _ignore_signals()
+    raised = _raise_priority()
     stdin = sys.stdin.buffer
     setup = read_frame(stdin)
     if not isinstance(setup, dict):
@@ -93,7 +107,11 @@ def main() -> int:
         w.finish()
         f.flush()
         os.fsync(f.fileno())
-    print(json.dumps({"frames": frames, "finished_by": "stop" if end else "eof"}))
+    print(
+        json.dumps(
+            {"frames": frames, "finished_by": "stop" if end else "eof", "priority_raised": raised}
+        )
+    )
     return 0
 
 
