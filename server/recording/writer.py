@@ -13,8 +13,8 @@ Three stages, none on the loop's path:
 Crash behaviour: the writer closes a chunk every `chunk_s` (a complete, compressed MCAP
 record handed to the OS). If this process is killed, the writer sees its pipe close and
 finishes the file (only the last <= 20 ms batch is lost). If the writer is killed too, the
-file ends after its last chunk (<= chunk_s lost) and still reads back (`reader.read_mcap`;
-`reader.recover` finishes it).
+file ends after its last chunk (chunk_s, plus what had not reached the writer) and reads
+back (`reader.read_mcap`; `reader.recover` finishes it).
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ from server.recording.source import StateSource
 log = logging.getLogger(__name__)
 
 #: Longest stretch of data a kill -9 of both processes may lose [s].
-CHUNK_S = 0.5
+CHUNK_S = 0.25
 #: Snapshots the queue holds (8 s at 500 Hz) before it drops.
 QUEUE_SIZE = 4000
 #: How often the feeder hands a batch to the writer process [s].
