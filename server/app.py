@@ -40,6 +40,7 @@ ROUTERS = (
     "server.routes.maps",
     "server.routes.teleop",
     "server.routes.cell",
+    "server.routes.recordings",
 )
 
 
@@ -76,14 +77,18 @@ def build_services(settings: Settings) -> Services:
             max_gradient=settings.control.max_gradient,
         ),
     )
+    runtime = rt.Runtime(cell=cell)
+    from server.recording.wiring import build_recordings
+
     return Services(
         settings=settings,
         store=store,
         workspaces=workspaces,
         maps=maps,
         teleop=teleop,
-        runtime=rt.Runtime(cell=cell),
+        runtime=runtime,
         token=token,
+        recordings=build_recordings(settings, store, maps, runtime),
     )
 
 
@@ -114,6 +119,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 load_demo(services)
             if settings.loop:
                 rt.start_loop(settings, services, services.runtime)
+            services.recordings.open()
             if settings.ui:
                 rt.start_ui(settings, services, services.runtime)
                 if services.runtime.ui is not None:
@@ -125,6 +131,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             ui_http = getattr(app.state, "ui_http", None)
             if ui_http is not None:
                 await ui_http.aclose()
+            services.recordings.close()
             rt.stop(services.runtime, services)
             fit_pool.shutdown()
             security.close()

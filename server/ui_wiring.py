@@ -43,7 +43,7 @@ class TeleopAdapter:
 
     def set_primary_target(self, position: np.ndarray, wxyz: np.ndarray) -> None:
         self._services.teleop.set_primary_target(
-            [float(v) for v in position], [float(v) for v in wxyz]
+            [float(v) for v in position], [float(v) for v in wxyz], source="ui"
         )
 
     def operator_target(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -232,8 +232,15 @@ def start_ui(settings: Settings, services: Any) -> Any:
     from web import OperatorUI
 
     cell = services.runtime.cell if services.runtime.cell is not None else cell_of(settings)
+    from server.recording.ui_port import RecordAdapter
+
+    recorder = RecordAdapter(services.recordings) if services.recordings is not None else None
     ui = OperatorUI(
-        ui_config(settings, cell), cell, TeleopAdapter(services), MapAdapter(services)
+        ui_config(settings, cell),
+        cell,
+        TeleopAdapter(services),
+        MapAdapter(services),
+        recorder=recorder,
     ).start()
     log.info("operator UI on %s", ui.url)
     return ui

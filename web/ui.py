@@ -36,6 +36,7 @@ from web.meshes import CellMeshes, cell_meshes
 from web.ports import ActiveMap, MapPort, TeleopPort
 from web.posing import CellPoser, invert, transform_points, transform_wxyz
 from web.scene_view import KEYPOINT_COLOURS, SceneView, all_finite, keypoint_colour
+from web.record_panel import RecordPanel
 from web.status import control_markdown, loop_state, report_markdown, status_markdown
 from web.widgets import (
     WidgetStates,
@@ -124,8 +125,11 @@ class OperatorUI(SceneView, FollowerMaps):
         maps: MapPort | None = None,
         *,
         model: mujoco.MjModel | None = None,
+        recorder: Any = None,
     ) -> None:
         self.config = config
+        # The record button (web/record_panel.py), when a `RecordPort` is given.
+        self.record_panel = RecordPanel(recorder, self._notify) if recorder is not None else None
         self.cell = cell
         self.teleop = teleop
         self.maps = maps
@@ -262,6 +266,8 @@ class OperatorUI(SceneView, FollowerMaps):
             self._panels.pop(client.client_id, None)
         self.access.disconnected(client.client_id)
         self.control.disconnect(client.client_id)
+        if self.record_panel is not None:
+            self.record_panel.forget(client.client_id)
 
     def _build_panel(self, panel: _Panel) -> None:
         client = panel.client
@@ -330,6 +336,8 @@ class OperatorUI(SceneView, FollowerMaps):
             disable_rotations=True,
         )
         panel.gizmo.on_update(lambda e: self._gizmo_event(cid, e))
+        if self.record_panel is not None:
+            self.record_panel.build(client)
 
     def _on_control_change(self, state: ControlState) -> None:
         with self._lock:
@@ -560,6 +568,8 @@ class OperatorUI(SceneView, FollowerMaps):
         text = status_markdown(snap) if snap is not None else "_waiting for the loop…_"
         for panel in panels:
             self._refresh_panel(panel, snap, status_text=text)
+        if self.record_panel is not None:
+            self.record_panel.refresh()
 
     def _refresh_panel(
         self, panel: _Panel, snap: Any, *, force: bool = False, status_text: str | None = None

@@ -50,13 +50,21 @@ NEEDS = {
     "revoke_token": Role.OBSERVER,
     "list_audit": Role.ADMIN,
     "get_cell": Role.OBSERVER,
+    "start_recording": Role.OPERATOR,
+    "list_recordings": Role.OBSERVER,
+    "get_recording": Role.OBSERVER,
+    "stop_recording": Role.OPERATOR,
+    "keep_recording": Role.OPERATOR,
+    "discard_recording": Role.OPERATOR,
+    "delete_recording": Role.OPERATOR,
+    "get_recording_mcap": Role.OBSERVER,
 }
 
 
 def _concrete(path: str) -> str:
     for key, value in (("{name}", "left"), ("{keypoint}", "red"), ("{id}", "999")):
         path = path.replace(key, value)
-    return path.replace("{robot}", "right_arm")
+    return path.replace("{robot}", "right_arm").replace("{rec_id}", "999")
 
 
 async def _accounts(c) -> dict[Role, dict[str, str]]:
