@@ -35,8 +35,8 @@ from web.lattice import Lattice
 from web.meshes import CellMeshes, cell_meshes
 from web.ports import ActiveMap, MapPort, TeleopPort
 from web.posing import CellPoser, invert, transform_points, transform_wxyz
-from web.scene_view import KEYPOINT_COLOURS, SceneView, all_finite, keypoint_colour
 from web.record_panel import RecordPanel
+from web.scene_view import KEYPOINT_COLOURS, SceneView, all_finite, keypoint_colour
 from web.status import control_markdown, loop_state, report_markdown, status_markdown
 from web.widgets import (
     WidgetStates,
