@@ -1,21 +1,14 @@
-"""`ControlLoop`: the paper's manipulator control for every arm of a cell, with safety.
+"""`ControlLoop`: the in-process runner of the controller (`sim.core.ControlCore`).
 
-Each tick (default 500 Hz, on its own thread with a steady clock, or stepped with
-`run_ticks(n)` faster than real time):
+The core decides what the arms do, one pure step at a time; this runner owns what a step must
+not: the thread and its steady clock (default 500 Hz), OS tuning (nice value, timer slack,
+SCHED_FIFO where the process may), the robot backend's I/O, the statistics (rate, tick time
+percentiles, deadline misses) and the thread-safe setters other threads call. Setters queue
+their input under a lock; the next tick hands everything queued to `core.step` at once.
 
-1. read every arm's joint state from the backend; forward kinematics in the IK model;
-2. the primary's target comes from the operator (`set_primary_target`); each follower's target
-   is `p_hat = Phi(p)`, `q_hat = Psi(p, q)` through its map (blended over `blend_s` after a map
-   switch, from where the arm stood over `engage_blend_s` after engaging, clamped to the
-   follower's workspace);
-3. one mink QP for all arms: `x_dot = kp (x - x_bar)` plus, when enabled, the feed-forward of
-   the primary target's velocity (`v` for the primary, `J_Phi(p) v` for each follower);
-4. the speed limiter scales every arm's command by one factor (Cartesian and joint limits);
-   the watchdog, disengage and e-stop override it;
-5. joint velocities go to the backend; `backend.step(dt)` (integrates the twin); a snapshot.
-
-Only the loop's thread touches the backend's physics and the IK model while it runs; other
-threads call the setters (which take a lock and copy) and read `snapshot()`.
+Each tick: read every arm's joint state from the backend; `core.step(inputs, states, dt)`;
+send the joint velocities and gripper commands; `backend.step(dt)` (integrates a twin); publish
+the snapshot and call the listeners.
 
 Time: the loop's own clock (`loop_time_s`) advances by `dt` per tick in `run_ticks`, and by the
 time that really passed (at least `dt`, at most 50 ms) on the thread, so the watchdog, blends,
@@ -26,82 +19,35 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import math
 import os
 import sys
 import threading
 import time
-from collections.abc import Mapping
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from sim.backend import RobotBackend
 from sim.config import DOWN_WXYZ, HOME_TCP_M, CellConfig
-from sim.errors import AdmissionError, BackendError, SimError, TargetError
-from sim.ik import IkSolver
+from sim.core import (
+    Command,
+    ControlCore,
+    MapInput,
+    StepInputs,
+    TargetInput,
+    Timing,
+    apply_map,
+)
+from sim.errors import AdmissionError, BackendError, SimError
+from sim.faults import Fault
 from sim.loop_config import LoopConfig
-from sim.poses import (
-    mat_to_wxyz,
-    norm3,
-    quat_conj_wxyz,
-    quat_log_wxyz,
-    quat_mul_wxyz,
-    rotate_wxyz,
-    slerp_wxyz,
-    transform_point,
-)
-from sim.safety import (
-    SHOULDER_HEIGHT_M,
-    SpeedLimiter,
-    Workspace,
-    check_pose,
-    smoothstep,
-    smoothstep_rate,
-)
-from sim.snapshot import LoopSnapshot, RobotSnapshot, frozen_array
+from sim.snapshot import LoopSnapshot
 
 # Longest time one late tick may advance the loop's clock and the twin [s].
 MAX_CATCH_UP_S = 0.05
 # prctl option of linux/prctl.h
 _PR_SET_TIMERSLACK = 29
-
-
-@dataclass
-class _Blend:
-    """A target moving from a fixed start pose (or an old map) to the live one."""
-
-    t0_s: float
-    duration_s: float
-    start_p: np.ndarray | None = None
-    start_q: np.ndarray | None = None
-    old_map: Any = None
-    old_map_id: str | None = None
-
-    def weight(self, t_s: float) -> tuple[float, float]:
-        """(w, dw/dt) at loop time t_s; w = 1 when done."""
-        if self.duration_s <= 0:
-            return 1.0, 0.0
-        x = (t_s - self.t0_s) / self.duration_s
-        return smoothstep(x), smoothstep_rate(x) / self.duration_s
-
-
-@dataclass
-class _Arm:
-    name: str
-    role: str
-    T_world_ws: np.ndarray
-    T_ws_world: np.ndarray
-    q_world_ws: np.ndarray
-    q_ws_world: np.ndarray
-    workspace: Workspace
-    map: Any = None
-    map_id: str | None = None
-    map_blend: _Blend | None = None
-    engage_blend: _Blend | None = None
-    gripper_cmd: float | None = None
-    last_cmd: np.ndarray = field(default_factory=lambda: np.zeros(6))
-    fault: str | None = None
 
 
 class _Stats:
@@ -134,7 +80,7 @@ class _Stats:
 
 
 class ControlLoop:
-    """Drives every arm of `cell` through `backend` (see the module docstring)."""
+    """Runs a `ControlCore` for `arms` (default: all) of `cell` through `backend`."""
 
     def __init__(
         self,
@@ -143,171 +89,101 @@ class ControlLoop:
         config: LoopConfig | None = None,
         *,
         ik_model: Any = None,
+        arms: tuple[str, ...] | None = None,
     ) -> None:
         self.cell = cell
         self.backend = backend
         self.config = config if config is not None else LoopConfig()
-        cfg = self.config
-        self.dt_s = cfg.dt_s
-        missing = [a.name for a in cell.arms if a.name not in tuple(backend.robots)]
+        self.dt_s = self.config.dt_s
+        names = cell.names if arms is None else tuple(arms)
+        missing = [n for n in names if n not in tuple(backend.robots)]
         if missing:
             raise SimError(f"backend: it does not drive the cell's arms {missing}")
-        for arm in cell.arms:
-            names = tuple(backend.joint_names(arm.name))
+        for name in names:
+            arm = cell.arm(name)
+            got = tuple(backend.joint_names(name))
             # A driver may prefix the names ("left_shoulder_pan_joint"); the order must match.
-            if len(names) != len(arm.joint_names) or not all(
+            if len(got) != len(arm.joint_names) or not all(
                 n == j or n.endswith(f"_{j}") or n.endswith(f"/{j}")
-                for n, j in zip(names, arm.joint_names, strict=True)
+                for n, j in zip(got, arm.joint_names, strict=True)
             ):
                 raise SimError(
-                    f"backend: arm {arm.name} has joints {list(names)}, the cell expects "
+                    f"backend: arm {name} has joints {list(got)}, the cell expects "
                     f"{list(arm.joint_names)}"
                 )
-        self._ik = IkSolver(
-            cell,
-            kp=cfg.kp,
-            dt_s=self.dt_s,
-            damping=cfg.ik_damping,
-            orientation_cost=cfg.orientation_cost,
-            max_joint_speed_rps=cfg.max_joint_speed_rps * cfg.hard_joint_speed_factor,
-            model=ik_model,
-        )
-        lo = np.array(cfg.workspace_lo_m)
-        hi = np.array(cfg.workspace_hi_m)
-        self._arms: dict[str, _Arm] = {}
-        for arm in cell.arms:
-            T_ws_base = arm.T_workspace_base
-            shoulder = transform_point(T_ws_base, np.array([0.0, 0.0, SHOULDER_HEIGHT_M]))
-            self._arms[arm.name] = _Arm(
-                name=arm.name,
-                role=arm.role,
-                T_world_ws=np.array(arm.T_world_workspace),
-                T_ws_world=np.linalg.inv(arm.T_world_workspace),
-                q_world_ws=mat_to_wxyz(arm.T_world_workspace[:3, :3]),
-                q_ws_world=quat_conj_wxyz(mat_to_wxyz(arm.T_world_workspace[:3, :3])),
-                workspace=Workspace(lo=lo, hi=hi, shoulder=shoulder, reach_m=cfg.reach_m),
-            )
-        self._primary = cell.primary.name
-        self._limiter = SpeedLimiter(
-            cfg.max_speed_mps, cfg.max_joint_speed_rps, cfg.limiter_release_s
-        )
+        self.core = ControlCore(cell, self.config, arms=names, ik_model=ik_model)
+        self._names = names
         self._lock = threading.RLock()
-        self._stats = _Stats(cfg.stats_window)
+        self._stats = _Stats(self.config.stats_window)
         self._thread: threading.Thread | None = None
         #: whether the loop's thread got `config.thread_nice` (None until it starts)
         self.priority_raised: bool | None = None
+        #: whether the loop's thread got SCHED_FIFO (None: not asked or not started)
+        self.sched_fifo: bool | None = None
         self._stop_event = threading.Event()
         self._stepping = threading.Lock()  # one ticker at a time (thread or run_ticks)
         self._listeners: list[Any] = []
         self._old_switch_interval: float | None = None
         self._last_tick_s = 0.0
+        self._deadline_misses = 0
         # For `yield_to_ticks`: the thread's next tick start (perf_counter), whether a tick
         # runs, and a count of finished ticks to wait on.
         self._next_tick_s = 0.0
         self._ticking = False
         self._ticks_done = 0
         self._tick_cond = threading.Condition(threading.Lock())
-
-        # Operator inputs (under _lock).
-        self._target_p: np.ndarray | None = None
-        self._target_q: np.ndarray | None = None
-        self._target_t = -np.inf
-        self._target_v_raw = np.zeros(3)
-        self._target_w_raw = np.zeros(3)
-        self._target_interval_s = 0.0
-        self._target_stamp = -np.inf
-        self._ref_p = np.zeros(3)
-        self._ref_q = np.array([1.0, 0.0, 0.0, 0.0])
-        self._engaged = False
-        self._estop = False
-        self._fault: str | None = None
-        self._engage_request = False
-        self._feedforward = cfg.feedforward
-
-        # Loop-thread state.
-        self._t = 0.0
-        self._seq = 0
-        self._v_ff = np.zeros(3)
-        self._w_ff = np.zeros(3)
-        self._stopping_t0: float | None = None
-        self._stop_cmd: dict[str, np.ndarray] = {}
-        self._watchdog_tripped = False
-        self._deadline_misses = 0
-        self._snapshot = self._initial_snapshot()
+        # Inputs queued for the next tick (under _lock).
+        self._commands: list[Command] = []
+        self._maps: list[MapInput] = []
+        self._target: TargetInput | None = None
+        self._gripper: dict[str, float] = {}
+        self._feedforward: bool | None = None
+        self._fault: tuple[Fault, str] | None = None
+        self._target_seq = 0
+        self._snapshot = self.core.initial_snapshot(time.monotonic())
 
     # ---------------------------------------------------------------- operator inputs
-    def set_primary_target(self, position: Any, wxyz: Any) -> None:
+    def set_primary_target(
+        self, position: Any, wxyz: Any, *, seq: int | None = None, stamp_s: float = math.nan
+    ) -> None:
         """The operator's target for the primary, in its workspace frame: position (3,) [m],
-        wxyz (4,). Raises TargetError for non-finite, non-unit, out-of-box or out-of-reach
-        poses (the previous target stays)."""
+        wxyz (4,); seq: the sender's sequence number (default: counted here); stamp_s: the
+        sender's `time.time()` when it made the target. Raises TargetError for non-finite,
+        non-unit, out-of-box or out-of-reach poses (the previous target stays)."""
         # In a gap between ticks (see yield_to_ticks): targets stream in from other threads
         # (REST, the UI, a device) and must not hold the GIL when a tick is due.
         self.yield_to_ticks(clear_s=0.3e-3)
-        p, q = check_pose(position, wxyz)
-        arm = self._arms[self._primary]
-        why = arm.workspace.violation(p, q)
-        if why is not None:
-            raise TargetError(f"target: {self._primary} {why}")
+        p, q = self.core.check_target(position, wxyz)
         # The velocity estimate needs the true spacing of the targets: the wall clock while the
         # thread runs (ticks may be late), the loop's clock when stepped with run_ticks.
-        stamp = time.perf_counter() if self.running else self._t
+        received = time.perf_counter() if self.running else self.core.loop_time_s
         with self._lock:
-            if self._target_p is None:
-                self._target_v_raw = np.zeros(3)
-                self._target_w_raw = np.zeros(3)
-                self._ref_p, self._ref_q, self._target_stamp = p, q, stamp
-            elif stamp - self._target_stamp >= 0.5 * self.dt_s:
-                # Differences over less than half a tick (a burst of targets after a stall)
-                # would turn timing noise into huge velocities: wait for a longer baseline.
-                interval = stamp - self._target_stamp
-                v = (p - self._ref_p) / interval
-                w = quat_log_wxyz(quat_mul_wxyz(q, quat_conj_wxyz(self._ref_q))) / interval
-                # A feed-forward is a hint, never a reason to move fast: bound it.
-                cap = 4.0 * self.config.max_speed_mps
-                n = norm3(v)
-                self._target_v_raw = v if n <= cap else v * (cap / n)
-                self._target_w_raw = w
-                self._target_interval_s = interval
-                self._ref_p, self._ref_q, self._target_stamp = p, q, stamp
-            self._target_p, self._target_q = p, q
-            self._target_t = self._t
+            self._target_seq = self._target_seq + 1 if seq is None else int(seq)
+            self._target = TargetInput(p, q, self._target_seq, float(stamp_s), received)
 
     def engage(self) -> None:
         """Engage the clutch: every arm starts from where it is and blends to its target."""
         with self._lock:
-            if self._estop:
+            if self._estop_pending():
                 raise SimError("engage: the e-stop is latched; reset() first")
-            self._engage_request = True
-            self._engaged = True
-            self._fault = None
+            self._commands.append(Command.ENGAGE)
 
     def disengage(self) -> None:
         """Release the clutch: every arm decelerates to a stop; targets may move freely."""
         with self._lock:
-            self._engaged = False
-            self._engage_request = False
+            self._commands.append(Command.DISENGAGE)
 
     def estop(self) -> None:
         """Zero velocity at once on every arm; latched until `reset()`."""
         with self._lock:
-            self._estop = True
-            self._engaged = False
-            self._engage_request = False
-            self._fault = "e-stop"
-        for robot in self._arms:
-            # Best effort: the loop keeps commanding zero; the fault is already latched.
-            with contextlib.suppress(BackendError):
-                self.backend.send_joint_velocities(robot, np.zeros(6))
+            self._commands.append(Command.ESTOP)
+        self._send_zeros()
 
     def reset(self) -> None:
         """Clear the e-stop and faults; the loop stays disengaged."""
         with self._lock:
-            self._estop = False
-            self._engaged = False
-            self._engage_request = False
+            self._commands.append(Command.RESET)
             self._fault = None
-            for arm in self._arms.values():
-                arm.fault = None
 
     def set_feedforward(self, enabled: bool) -> None:
         """Switch the velocity feed-forward on or off (takes effect next tick)."""
@@ -315,7 +191,7 @@ class ControlLoop:
             self._feedforward = bool(enabled)
 
     def set_follower_map(
-        self, robot: str, map: Any, *, map_id: str | None = None, force: bool = False
+        self, robot: str, map: Any, *, map_id: Any = None, force: bool = False
     ) -> None:
         """Make `map` (a `mapping.Map` from the primary's workspace to `robot`'s; None: the
         identity) the follower's active map, blending over `blend_s`.
@@ -323,10 +199,10 @@ class ControlLoop:
         Admission: over the workspace box, a map that folds (`min_det <= 0`) or whose max
         gradient exceeds `max_gradient` raises AdmissionError unless `force`.
         """
-        arm = self._arms.get(robot)
-        if arm is None:
-            raise SimError(f"robot: unknown robot {robot!r}; the cell has {list(self._arms)}")
-        if arm.role != "follower":
+        role = self.core.role(robot)
+        if role is None:
+            raise SimError(f"robot: unknown robot {robot!r}; the loop has {list(self._names)}")
+        if role != "follower":
             raise SimError(f"robot: {robot} is the primary; maps are set on followers")
         if map is not None:
             for attr in ("position", "orientation", "jacobian"):
@@ -336,37 +212,16 @@ class ControlLoop:
                 self._admit(robot, map)
             # Evaluate once here, on the caller's thread: a map whose first call compiles
             # kernels (or fails) must not stall or fault the loop's thread.
-            with self._lock:
-                probe = self._target_p, self._target_q
-            p = (
-                probe[0]
-                if probe[0] is not None
-                else self._arms[self._primary].workspace.clamp(
-                    np.array(HOME_TCP_M), np.array(DOWN_WXYZ)
-                )
-            )
-            q = probe[1] if probe[1] is not None else np.array(DOWN_WXYZ)
+            probe = self.core.target()
+            if probe is None:
+                down = np.array(DOWN_WXYZ)
+                probe = (self.core.clamp_to_primary_box(np.array(HOME_TCP_M), down), down)
             try:
-                _apply_map(map, p, q)
+                apply_map(map, probe[0], probe[1])
             except Exception as exc:
                 raise SimError(f"map for {robot}: evaluating it failed: {exc}") from exc
         with self._lock:
-            if self._engaged and self.config.blend_s > 0 and (map is not arm.map):
-                arm.map_blend = _Blend(
-                    t0_s=self._t,
-                    duration_s=self.config.blend_s,
-                    old_map=self._effective_old_map(arm),
-                    old_map_id=arm.map_id,
-                )
-            else:
-                arm.map_blend = None
-            arm.map = map
-            arm.map_id = map_id
-
-    def _effective_old_map(self, arm: _Arm) -> Any:
-        # A switch during a blend restarts from the map being blended to (a small step of at
-        # most the remaining blend; acceptable, and the speed limiter bounds it).
-        return arm.map
+            self._maps.append(MapInput(robot, map, map_id))
 
     def _admit(self, robot: str, map: Any) -> None:
         # Submodules, not the package: works even where `mapping` resolves as a namespace.
@@ -391,8 +246,8 @@ class ControlLoop:
 
     def set_gripper(self, robot: str, closure: float) -> None:
         """Gripper command for `robot`: closure in [0, 1] (0 open, 1 closed)."""
-        if robot not in self._arms:
-            raise SimError(f"robot: unknown robot {robot!r}; the cell has {list(self._arms)}")
+        if self.core.role(robot) is None:
+            raise SimError(f"robot: unknown robot {robot!r}; the loop has {list(self._names)}")
         try:
             c = float(closure)
         except (TypeError, ValueError):
@@ -400,7 +255,14 @@ class ControlLoop:
         if not 0.0 <= c <= 1.0:
             raise SimError(f"closure: must lie in [0, 1], got {closure!r}")
         with self._lock:
-            self._arms[robot].gripper_cmd = c
+            self._gripper[robot] = c
+
+    def report_fault(self, code: Fault, detail: str) -> None:
+        """A fault seen outside the loop (the controller node: server silent); the arms stop
+        at once and the next tick latches it."""
+        with self._lock:
+            self._fault = (code, detail)
+        self._send_zeros()
 
     def add_listener(self, callback: Any) -> None:
         """Call `callback(snapshot)` on the loop's thread after every tick (keep it short)."""
@@ -411,6 +273,21 @@ class ControlLoop:
         with self._lock:
             if callback in self._listeners:
                 self._listeners.remove(callback)
+
+    def _estop_pending(self) -> bool:
+        latched = self.core.estop_latched
+        for cmd in self._commands:
+            if cmd is Command.ESTOP:
+                latched = True
+            elif cmd is Command.RESET:
+                latched = False
+        return latched
+
+    def _send_zeros(self) -> None:
+        for robot in self._names:
+            # Best effort: the loop keeps commanding zero; the fault is already latched.
+            with contextlib.suppress(BackendError):
+                self.backend.send_joint_velocities(robot, np.zeros(6))
 
     # ---------------------------------------------------------------- running
     def start(self) -> None:
@@ -436,9 +313,7 @@ class ControlLoop:
         if self._old_switch_interval is not None:
             sys.setswitchinterval(self._old_switch_interval)
             self._old_switch_interval = None
-        for robot in self._arms:
-            with contextlib.suppress(BackendError):
-                self.backend.send_joint_velocities(robot, np.zeros(6))
+        self._send_zeros()
 
     @property
     def running(self) -> bool:
@@ -488,12 +363,22 @@ class ControlLoop:
                 )
 
     def _raise_priority(self) -> None:
+        tid = threading.get_native_id()
+        fifo = self.config.sched_fifo_priority
+        if fifo is not None:
+            try:
+                # Real-time class for this thread alone (needs root or CAP_SYS_NICE); the
+                # kernel's RT throttling still leaves 5 % of each core to everything else.
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(fifo))
+                self.sched_fifo = True
+            except (PermissionError, OSError, AttributeError):
+                self.sched_fifo = False
         nice = self.config.thread_nice
         if nice is None:
             return
         try:
             # On Linux a thread is a schedulable task: this touches only the loop's thread.
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
             self.priority_raised = True
         except (PermissionError, OSError, AttributeError):
             self.priority_raised = False
@@ -551,331 +436,57 @@ class ControlLoop:
 
     # ---------------------------------------------------------------- one tick
     def _tick(self, wall_s: float, dt: float) -> None:
-        cfg = self.config
         with self._lock:
-            estop = self._estop
-            engaged = self._engaged
-            engage_request = self._engage_request
-            self._engage_request = False
-            target_p = self._target_p
-            target_q = self._target_q
-            target_age = self._t - self._target_t
-            v_raw, w_raw = self._target_v_raw, self._target_w_raw
-            interval = self._target_interval_s
-            feedforward = self._feedforward
-            grip = {n: a.gripper_cmd for n, a in self._arms.items()}
-            for a in self._arms.values():
-                a.gripper_cmd = None
+            commands, self._commands = tuple(self._commands), []
+            maps, self._maps = tuple(self._maps), []
+            target, self._target = self._target, None
+            gripper, self._gripper = self._gripper, {}
+            feedforward, self._feedforward = self._feedforward, None
+            fault, self._fault = self._fault, None
             listeners = list(self._listeners)
-
-        # 1. state
         states = {}
         try:
-            for robot in self._arms:
+            for robot in self._names:
                 states[robot] = self.backend.read_state(robot)
-            self._ik.set_joint_positions({r: s.positions for r, s in states.items()})
         except (BackendError, SimError) as exc:
-            self._on_fault(f"backend: {exc}")
-            self._publish(wall_s, states, {}, {}, 1.0, None, listeners)
-            self._advance(dt)
-            return
-        with self._lock:
-            if self._fault is not None and self._fault.startswith("backend:"):
-                # The arms answer again: say so, but stay disengaged until engage().
-                self._fault = "e-stop" if self._estop else None
-        actual: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        for robot, arm in self._arms.items():
-            p_w, q_w = self._ik.tcp_pose(robot)
-            actual[robot] = (
-                transform_point(arm.T_ws_world, p_w),
-                rotate_wxyz(arm.q_ws_world, q_w),
-            )
-
-        # Feed-forward velocity estimate of the primary target (filtered, zero when stale).
-        stale = target_age > max(3.0 * interval, 0.05) or target_p is None
-        v_in = np.zeros(3) if stale else v_raw
-        w_in = np.zeros(3) if stale else w_raw
-        alpha = 1.0 if cfg.feedforward_filter_s <= 0 else min(1.0, dt / cfg.feedforward_filter_s)
-        self._v_ff = self._v_ff + alpha * (v_in - self._v_ff)
-        self._w_ff = self._w_ff + alpha * (w_in - self._w_ff)
-
-        targets: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        commands: dict[str, np.ndarray] = {}
-        scale, limited_by = 1.0, None
-        tracking = engaged and not estop and target_p is not None
-        if engaged and target_p is None:
-            # Engaged before any target: hold the primary where it is.
-            with self._lock:
-                self._target_p, self._target_q = actual[self._primary]
-                self._target_t = self._t
-            target_p, target_q = actual[self._primary]
-            tracking, target_age = True, 0.0
-        if tracking and target_age > cfg.watchdog_timeout_s:
-            self._watchdog_tripped = True
-            with self._lock:
-                if self._fault is None:  # also after an engage() that cleared an older trip
-                    self._fault = (
-                        f"watchdog: no primary target for {target_age:.3f} s "
-                        f"(timeout {cfg.watchdog_timeout_s} s); arms stopped"
-                    )
-            tracking = False
-        elif tracking and self._watchdog_tripped:
-            # Targets are back: resume from where the arms stopped, without a jump.
-            self._watchdog_tripped = False
-            with self._lock:
-                if self._fault is not None and self._fault.startswith("watchdog"):
-                    self._fault = None
-            engage_request = True
-
-        if estop:
-            commands = {r: np.zeros(6) for r in self._arms}
-            self._stopping_t0 = None
-            self._limiter.reset()
-        elif tracking:
-            self._stopping_t0 = None
-            if engage_request:
-                for robot, arm in self._arms.items():
-                    arm.engage_blend = _Blend(
-                        t0_s=self._t,
-                        duration_s=cfg.engage_blend_s,
-                        start_p=actual[robot][0].copy(),
-                        start_q=actual[robot][1].copy(),
-                    )
-                    arm.last_cmd = np.zeros(6)
-                self._limiter.reset()
-            try:
-                targets, ff = self._targets(target_p, target_q, feedforward)
-                world_t, world_ff = {}, {}
-                for robot, (p, q) in targets.items():
-                    arm = self._arms[robot]
-                    world_t[robot] = (
-                        transform_point(arm.T_world_ws, p),
-                        rotate_wxyz(arm.q_world_ws, q),
-                    )
-                    if robot in ff:
-                        R = arm.T_world_ws[:3, :3]
-                        world_ff[robot] = (R @ ff[robot][0], R @ ff[robot][1])
-                result = self._ik.solve(world_t, world_ff if world_ff else None)
-            except Exception as exc:
-                self._on_fault(f"control: {type(exc).__name__}: {exc}")
-                self._publish(wall_s, states, actual, {}, 1.0, None, listeners)
-                self._advance(dt)
-                return
-            speeds = {r: norm3(v) for r, v in result.tcp_velocity.items()}
-            joint = {r: float(np.abs(v).max()) for r, v in result.velocities.items()}
-            scale, limited_by = self._limiter.update(speeds, joint, dt)
-            commands = {r: v * scale for r, v in result.velocities.items()}
-        else:
-            # Disengaged or watchdog: ramp the last command down to zero.
-            if self._stopping_t0 is None:
-                self._stopping_t0 = self._t
-                self._stop_cmd = {r: a.last_cmd.copy() for r, a in self._arms.items()}
-            k = max(0.0, 1.0 - (self._t - self._stopping_t0) / cfg.stop_decel_s)
-            commands = {r: self._stop_cmd.get(r, np.zeros(6)) * k for r in self._arms}
-            self._limiter.reset()
-            for arm in self._arms.values():
-                arm.engage_blend = None
-
-        try:
-            for robot, cmd in commands.items():
-                self.backend.send_joint_velocities(robot, cmd)
-                self._arms[robot].last_cmd = cmd
-            for robot, c in grip.items():
-                if c is not None:
-                    self.backend.send_gripper(robot, c)
-            self.backend.step(dt)
-        except (BackendError, SimError) as exc:
-            self._on_fault(f"backend: {exc}")
-        if not tracking and target_p is not None:
-            # Not driving the arms: still show where each target is (the operator may be
-            # repositioning), without blends or feed-forward.
-            for arm in self._arms.values():
-                arm.engage_blend = None
-            try:
-                targets, _ = self._targets(target_p, target_q, False)
-            except Exception:  # display only; the arms are not driven
-                targets = {}
-        self._publish(
-            wall_s, states, actual, targets, scale, limited_by, listeners, commands, tracking
-        )
-        self._advance(dt)
-
-    def _advance(self, dt: float) -> None:
-        self._seq += 1
-        self._t += dt
-
-    def _on_fault(self, message: str) -> None:
-        with self._lock:
-            if not self._estop:  # a latched e-stop stays the headline
-                self._fault = message
-            self._engaged = False
-            self._engage_request = False
-        for robot, arm in self._arms.items():
-            arm.last_cmd = np.zeros(6)
-            with contextlib.suppress(BackendError):
-                self.backend.send_joint_velocities(robot, np.zeros(6))
-
-    def _targets(
-        self, p: np.ndarray, q: np.ndarray, feedforward: bool
-    ) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], dict[str, tuple[np.ndarray, np.ndarray]]]:
-        """Each arm's target and feed-forward velocity, in its workspace frame."""
-        t = self._t
-        v, w = self._v_ff, self._w_ff
-        targets: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        ff: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        for robot, arm in self._arms.items():
-            arm.fault = None
-            if arm.role == "primary":
-                tp, tq, tv = p, q, v
-            else:
-                tp, tq, J = _apply_map(arm.map, p, q)
-                tv = J @ v
-                blend = arm.map_blend
-                if blend is not None:
-                    wgt, rate = blend.weight(t)
-                    if wgt >= 1.0:
-                        arm.map_blend = None
-                    else:
-                        op, oq, oJ = _apply_map(blend.old_map, p, q)
-                        tv = (1 - wgt) * (oJ @ v) + wgt * tv + rate * (tp - op)
-                        tp = (1 - wgt) * op + wgt * tp
-                        tq = slerp_wxyz(oq, tq, wgt)
-                why = arm.workspace.violation(tp, tq)
-                if why is not None:
-                    tp = arm.workspace.clamp(tp, tq)
-                    tv = np.zeros(3)
-                    arm.fault = f"mapped target clamped: {why}"
-            tw = w
-            eb = arm.engage_blend
-            if eb is not None:
-                wgt, rate = eb.weight(t)
-                if wgt >= 1.0:
-                    arm.engage_blend = None
-                else:
-                    tv = wgt * tv + rate * (tp - eb.start_p)
-                    tw = wgt * w
-                    tp = (1 - wgt) * eb.start_p + wgt * tp
-                    tq = slerp_wxyz(eb.start_q, tq, wgt)
-            targets[robot] = (tp, tq)
-            if feedforward:
-                ff[robot] = (tv, tw)
-        return targets, ff
-
-    # ---------------------------------------------------------------- snapshots
-    def _initial_snapshot(self) -> LoopSnapshot:
-        robots = {}
-        for robot, arm in self._arms.items():
-            robots[robot] = RobotSnapshot(
-                role=arm.role,
-                map_id=arm.map_id,
-                target_position=None,
-                target_wxyz=None,
-                actual_position=None,
-                actual_wxyz=None,
-                joint_positions=None,
-                speed_mps=0.0,
-                limited=False,
-                tracking_error_m=None,
-            )
-        return LoopSnapshot(
-            engaged=False,
-            estop=False,
-            fault=None,
-            rate_hz=0.0,
-            tick_p99_ms=0.0,
-            deadline_misses=0,
-            stamp_s=time.monotonic(),
-            seq=0,
-            robots=robots,
-            feedforward=self._feedforward,
-        )
-
-    def _publish(
-        self,
-        wall_s: float,
-        states: Mapping[str, Any],
-        actual: Mapping[str, tuple[np.ndarray, np.ndarray]],
-        targets: Mapping[str, tuple[np.ndarray, np.ndarray]],
-        scale: float,
-        limited_by: str | None,
-        listeners: list[Any],
-        commands: Mapping[str, np.ndarray] | None = None,
-        tracking: bool = False,
-    ) -> None:
-        robots: dict[str, RobotSnapshot] = {}
-        for robot, arm in self._arms.items():
-            st = states.get(robot)
-            target = targets.get(robot)
-            act = actual.get(robot)
-            speed = 0.0
-            commanded = 0.0
-            if st is not None and act is not None:
-                J = self._ik.tcp_linear_jacobian(robot)
-                speed = norm3(J @ st.velocities)
-                if commands is not None and robot in commands:
-                    commanded = norm3(J @ commands[robot])
-            err = None
-            if target is not None and act is not None:
-                err = norm3(target[0] - act[0])
-            robots[robot] = RobotSnapshot(
-                role=arm.role,
-                map_id=arm.map_id,
-                target_position=None if target is None else frozen_array(target[0]),
-                target_wxyz=None if target is None else frozen_array(target[1]),
-                actual_position=None if act is None else frozen_array(act[0]),
-                actual_wxyz=None if act is None else frozen_array(act[1]),
-                joint_positions=None if st is None else frozen_array(st.positions),
-                speed_mps=speed,
-                limited=scale < 1.0,
-                tracking_error_m=err,
-                fault=arm.fault,
-                commanded_mps=commanded,
-                gripper=float(st.gripper) if st is not None else float("nan"),
-                map_blend=1.0 if arm.map_blend is None else arm.map_blend.weight(self._t)[0],
-                tracking=bool(tracking),
-            )
-        with self._lock:
-            engaged, estop, fault = self._engaged, self._estop, self._fault
-            feedforward = self._feedforward
-        snap = LoopSnapshot(
-            engaged=engaged,
-            estop=estop,
-            fault=fault,
-            rate_hz=self._stats.rate_hz,
-            tick_p99_ms=self._stats.p99_ms if self._stats.n else 0.0,
+            fault = (Fault.BACKEND, str(exc))
+        stats = self._stats
+        timing = Timing(
+            rate_hz=stats.rate_hz,
+            tick_p50_ms=stats.p50_ms if stats.n else 0.0,
+            tick_p99_ms=stats.p99_ms if stats.n else 0.0,
             deadline_misses=self._deadline_misses,
-            stamp_s=time.monotonic(),
-            seq=self._seq + 1,
-            robots=robots,
-            loop_time_s=self._t,
-            speed_scale=scale,
-            limited_by=limited_by,
-            tick_p50_ms=self._stats.p50_ms if self._stats.n else 0.0,
             last_tick_ms=self._last_tick_s * 1e3,
             running=self.running,
-            feedforward=feedforward,
+            stamp_s=time.monotonic(),
         )
-        self._snapshot = snap
+        inputs = StepInputs(
+            target=target,
+            commands=commands,
+            maps=maps,
+            gripper=gripper,
+            feedforward=feedforward,
+            fault=fault,
+            timing=timing,
+        )
+        out = self.core.step(inputs, states, dt)
+        with self._lock:
+            # An e-stop that came in while this tick computed wins over its commands.
+            estop_now = Command.ESTOP in self._commands
+        try:
+            for robot, cmd in out.commands.items():
+                self.backend.send_joint_velocities(robot, np.zeros(6) if estop_now else cmd)
+            for robot, c in out.gripper.items():
+                self.backend.send_gripper(robot, c)
+            self.backend.step(dt)
+        except (BackendError, SimError) as exc:
+            self.core.fault_now(Fault.BACKEND, str(exc))
+            self._send_zeros()
+        self._snapshot = out.snapshot
         for callback in listeners:
             try:
-                callback(snap)
+                callback(out.snapshot)
             except Exception:
                 with self._lock:
                     if callback in self._listeners:
                         self._listeners.remove(callback)
-
-
-def _apply_map(map: Any, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(p_hat (3,), q_hat (4,), J (3, 3)) of a map (None: identity)."""
-    if map is None:
-        return p, q, np.eye(3)
-    if hasattr(map, "pose"):
-        tp, tq = map.pose(p, q)
-    else:
-        tp, tq = map.position(p), map.orientation(p, q)
-    tp = np.asarray(tp, dtype=float).reshape(3)
-    tq = np.asarray(tq, dtype=float).reshape(4)
-    J = np.asarray(map.jacobian(p), dtype=float).reshape(3, 3)
-    if not (np.isfinite(tp).all() and np.isfinite(tq).all() and np.isfinite(J).all()):
-        raise TargetError("map: returned a non-finite pose or Jacobian")
-    return tp, tq / norm3(tq), J

@@ -57,6 +57,11 @@ class LoopConfig:
     do not starve it (needs root or CAP_SYS_NICE; otherwise the thread keeps the process's
     and the snapshot says `priority_raised: False`); None leaves it alone."""
 
+    sched_fifo_priority: int | None = None
+    """SCHED_FIFO priority (1..99) asked for the loop's own OS thread (needs root or
+    CAP_SYS_NICE; otherwise it keeps its class and `ControlLoop.sched_fifo` is False); None
+    leaves the scheduling class alone. `replica controller` asks for it by default."""
+
     def __post_init__(self) -> None:
         positive = (
             "rate_hz",
@@ -97,6 +102,13 @@ class LoopConfig:
         ):
             raise SimError(
                 f"loop config: thread_nice must be an integer in [-20, 19], got {nice!r}"
+            )
+        fifo = self.sched_fifo_priority
+        if fifo is not None and (
+            isinstance(fifo, bool) or not isinstance(fifo, int) or not 1 <= fifo <= 99
+        ):
+            raise SimError(
+                f"loop config: sched_fifo_priority must be an integer in [1, 99], got {fifo!r}"
             )
         if int(self.stats_window) < 10:
             raise SimError("loop config: stats_window must be >= 10 ticks")

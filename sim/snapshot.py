@@ -82,6 +82,14 @@ class LoopSnapshot:
     """Compute time of the previous tick [ms]."""
     running: bool = False
     feedforward: bool = True
+    fault_code: str | None = None
+    """Name of the `sim.Fault` behind `fault` (`"WATCHDOG"`, ...), None without a fault."""
+    target_seq: int = -1
+    """Sequence number of the primary target this tick acted on (-1: none yet)."""
+    target_stamp_s: float = float("nan")
+    """The sender's stamp of that target (`time.time()` where it was made) [s]."""
+    target_received_s: float = float("nan")
+    """When the runner received that target (its own clock) [s]."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "robots", MappingProxyType(dict(self.robots)))
