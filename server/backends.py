@@ -68,3 +68,16 @@ def build_backend(settings: Settings, cell: object) -> RobotBackend:
     from server.errors import SettingsError
 
     raise SettingsError(f"backend: unknown backend '{settings.backend}' (use mujoco or zenoh)")
+
+
+def zenoh_link_config(connect: list[str], listen: list[str]) -> ZenohConfig:
+    """The server <-> controller link: a peer on the given endpoints, scouting off."""
+    from sim.errors import BackendError
+    from sim.zenoh_backend import ZenohConfig
+
+    try:
+        return ZenohConfig(mode="peer", connect=tuple(connect), listen=tuple(listen))
+    except BackendError as exc:
+        from server.errors import SettingsError
+
+        raise SettingsError(f"controller: {exc}") from None

@@ -17,6 +17,7 @@ from mapping.errors import ReplicaError
 COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("server.commands.serve", "run the REST API, the operator UI and the control loop"),
     "robot-sim": ("server.commands.robot_sim", "simulate arms behind Zenoh (a robot-side peer)"),
+    "controller": ("server.commands.controller", "run the control loop of a cell as a Zenoh node"),
 }
 
 # bench suite -> (module, one-line help)
@@ -27,6 +28,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "zenoh": ("server.bench.zenoh", "command-to-state round trip over Zenoh"),
     "capture": ("server.bench.capture", "AprilTag detection time and keypoint accuracy"),
     "ui": ("server.bench.ui", "control loop rate with browsers on the operator UI"),
+    "load": ("server.bench.load", "serve + controller under web load: misses, PUT, WS, e-stop"),
 }
 
 

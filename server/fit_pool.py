@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import atexit
 import multiprocessing
+import os
+import signal
 import threading
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -31,9 +33,23 @@ def _get(workers: int) -> ProcessPoolExecutor:
                 _pool.shutdown(wait=False, cancel_futures=True)
             ctx = multiprocessing.get_context("forkserver")
             ctx.set_forkserver_preload(["numpy", "scipy", "mapping"])
-            _pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=warm)
+            _pool = ProcessPoolExecutor(
+                max_workers=workers,
+                mp_context=ctx,
+                initializer=_worker_init,
+                initargs=(os.getpid(),),
+            )
             _workers = workers
         return _pool
+
+
+def _worker_init(server_pid: int) -> None:
+    """In each worker: die with the server (the worker's parent is the forkserver, which
+    outlives a `kill -9` of the server), then warm up."""
+    from server.lifeline import die_with
+
+    die_with(server_pid, signal.SIGKILL, grace_s=0.0)
+    warm()
 
 
 def warm() -> None:

@@ -1,4 +1,10 @@
-"""Start and stop what the settings ask for besides the API: the control loop and the UI.
+"""Start and stop what the settings ask for besides the API: the controllers and the UI.
+
+By default the control loop runs in child processes (`replica controller`, one per
+`controller.split` entry, on a loopback Zenoh link) that die with this one and are restarted
+when they die; `controller.connect` drives controllers that run elsewhere instead, and
+`controller.in_process` keeps the loop in this process (no Zenoh). The teleop service drives
+all of them through one `sim.controller.ControllerClient` (or the in-process `ControlLoop`).
 
 Everything heavy (MuJoCo, mink, viser, Zenoh) is imported here, lazily and only when asked,
 so `replica serve --no-loop --no-ui` imports none of it.
@@ -6,8 +12,15 @@ so `replica serve --no-loop --no-ui` imports none of it.
 
 from __future__ import annotations
 
+import json
 import logging
+import os
+import socket
+import subprocess
+import sys
+import threading
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from server.settings import Settings
@@ -23,6 +36,7 @@ class Runtime:
     backend: Any = None
     loop: Any = None
     ui: Any = None
+    children: list[Any] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
 
     @property
@@ -30,18 +44,76 @@ class Runtime:
         return getattr(self.ui, "url", None)
 
 
-def loop_config(settings: Settings) -> Any:
-    """`sim.LoopConfig` from `settings.control` (fields of the same names)."""
+def cell_for(settings: Settings) -> Any:
+    """The cell replica drives: the one place it comes from (the paper's cell for now; the
+    cell file's `load_cell` takes over here)."""
+    import sim
+
+    return sim.paper_cell()
+
+
+def cell_to_json(cell: Any) -> str:
+    """The cell as JSON, for `replica controller --cell FILE` (until the cell file lands)."""
+    arms = [
+        {
+            "name": a.name,
+            "role": a.role,
+            "T_world_base": a.T_world_base.tolist(),
+            "T_world_workspace": a.T_world_workspace.tolist(),
+            "keypoints": {k: v.tolist() for k, v in a.keypoints.items()},
+            "joint_names": list(a.joint_names),
+            "home_q": a.home_q.tolist(),
+        }
+        for a in cell.arms
+    ]
+    return json.dumps({"arms": arms})
+
+
+def cell_from_file(path: Path) -> Any:
+    """The cell of a `cell_to_json` file (SettingsError naming the problem)."""
+    import numpy as np
+
+    from server.errors import SettingsError
+    from sim.config import ArmConfig, CellConfig
+    from sim.errors import SimError
+
+    try:
+        data = json.loads(Path(path).read_text())
+        arms = tuple(
+            ArmConfig(
+                name=a["name"],
+                role=a["role"],
+                T_world_base=np.array(a["T_world_base"]),
+                T_world_workspace=np.array(a["T_world_workspace"]),
+                keypoints={k: np.array(v) for k, v in a.get("keypoints", {}).items()},
+                joint_names=tuple(a["joint_names"]),
+                home_q=np.array(a["home_q"]),
+            )
+            for a in data["arms"]
+        )
+        return CellConfig(arms=arms)
+    except OSError as exc:
+        raise SettingsError(f"cell: cannot read '{path}': {exc.strerror}") from None
+    except (ValueError, KeyError, TypeError, SimError) as exc:
+        raise SettingsError(f"cell: '{path}' is not a cell: {exc}") from None
+
+
+def loop_config(settings: Settings, **extra: Any) -> Any:
+    """`sim.LoopConfig` from `settings.control` (fields of the same names) and `extra`."""
     import dataclasses
 
     from sim import LoopConfig
 
-    given = settings.control.model_dump()
+    given = {**settings.control.model_dump(), **extra}
     names = {f.name for f in dataclasses.fields(LoopConfig)}
     return LoopConfig(**{k: v for k, v in given.items() if k in names})
 
 
 def start_loop(settings: Settings, services: Any, runtime: Runtime) -> None:
+    """The control loop: controller children (default), remote controllers, or in-process."""
+    if not settings.controller.in_process:
+        start_controllers(settings, services, runtime)
+        return
     try:
         import sim
         from server.backends import build_backend
@@ -55,7 +127,7 @@ def start_loop(settings: Settings, services: Any, runtime: Runtime) -> None:
         log.error(msg)
         runtime.problems.append(msg)
         return
-    runtime.cell = sim.paper_cell()
+    runtime.cell = cell_for(settings)
     runtime.backend = build_backend(settings, runtime.cell)
     try:
         runtime.loop = sim.ControlLoop(runtime.cell, runtime.backend, loop_config(settings))
@@ -70,6 +142,130 @@ def start_loop(settings: Settings, services: Any, runtime: Runtime) -> None:
     log.info(
         "control loop running at %.0f Hz (%s backend)", settings.control.rate_hz, settings.backend
     )
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def client_config(settings: Settings, zenoh: Any) -> Any:
+    from sim.controller.client import ClientConfig
+
+    c, ctl = settings.controller, settings.control
+    return ClientConfig(
+        cell_key=c.cell_key,
+        zenoh=zenoh,
+        heartbeat_period_s=c.heartbeat_period_s,
+        lost_timeout_s=c.lost_timeout_s,
+        command_timeout_s=c.command_timeout_s,
+        workspace_lo_m=tuple(ctl.workspace_lo_m),
+        workspace_hi_m=tuple(ctl.workspace_hi_m),
+    )
+
+
+def child_argv(settings: Settings, cell_file: Path, arms: str, cid: str, link: str) -> list[str]:
+    """`replica controller` for one child: the cell by file, the link by endpoint; every other
+    setting goes through the environment (`child_env`)."""
+    argv = [sys.executable, "-m", "server.cli", "controller", "--cell", str(cell_file)]
+    argv += ["--id", cid, "--connect", link, "--parent-pid", str(os.getpid())]
+    if arms:
+        argv += ["--arms", arms]
+    return argv
+
+
+def child_env(settings: Settings) -> dict[str, str]:
+    """This server's effective settings for a child, as `REPLICA_*` variables."""
+    env = dict(os.environ)
+    env.pop("REPLICA_CONFIG", None)  # everything it said is in the variables below
+    env["REPLICA_BACKEND"] = settings.backend
+    env["REPLICA_LOG_LEVEL"] = settings.log_level
+    for name in ("control", "zenoh", "controller"):
+        env[f"REPLICA_{name.upper()}"] = getattr(settings, name).model_dump_json()
+    env["REPLICA_DATA_DIR"] = str(settings.data_dir)
+    return env
+
+
+class ControllerChild:
+    """One `replica controller` child, restarted when it dies (while the server runs)."""
+
+    def __init__(self, argv: list[str], env: dict[str, str], name: str) -> None:
+        self.argv, self.env, self.name = argv, env, name
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.restarts = 0
+        self._stop = threading.Event()
+        self._started = threading.Event()
+        # Spawned from this long-lived thread: PR_SET_PDEATHSIG fires when the thread that
+        # forked the child ends, so a short-lived one would kill the child early.
+        self._thread = threading.Thread(target=self._supervise, name=f"replica-{name}", daemon=True)
+
+    def start(self) -> ControllerChild:
+        self._thread.start()
+        self._started.wait(10)
+        return self
+
+    def _supervise(self) -> None:
+        while not self._stop.is_set():
+            self.proc = subprocess.Popen(self.argv, env=self.env, stdin=subprocess.DEVNULL)
+            self._started.set()
+            code = self.proc.wait()
+            if self._stop.is_set():
+                return
+            log.error("controller %s exited with %s; restarting it", self.name, code)
+            self.restarts += 1
+            self._stop.wait(0.5)
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self._stop.set()
+        proc = self.proc
+        if proc is not None and proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout_s)
+        self._thread.join(timeout_s)
+
+
+def start_controllers(settings: Settings, services: Any, runtime: Runtime) -> None:
+    from server.backends import zenoh_link_config
+    from sim.controller.client import ControllerClient
+
+    c = settings.controller
+    runtime.cell = cell = cell_for(settings)
+    if c.connect:
+        link = zenoh_link_config(connect=c.connect, listen=c.listen)
+    else:
+        listen = list(c.listen) or [f"tcp/127.0.0.1:{free_port()}"]
+        link = zenoh_link_config(connect=[], listen=listen)
+    client = ControllerClient(cell, client_config(settings, link)).start()
+    runtime.loop = client
+    roles = {arm.name: arm.role for arm in cell.arms}
+    services.teleop.attach_loop(client, roles)
+    client.on_controller_up(lambda cid: services.teleop.push_maps_soon())
+    if not c.connect:
+        run_dir = Path(settings.data_dir) / "run"
+        run_dir.mkdir(parents=True, exist_ok=True)
+        cell_file = run_dir / f"cell-{os.getpid()}.json"
+        cell_file.write_text(cell_to_json(cell))
+        groups = list(c.split) or [""]
+        env = child_env(settings)
+        for i, arms in enumerate(groups):
+            cid = f"c{i}"
+            argv = child_argv(settings, cell_file, arms, cid, link.listen[0])
+            runtime.children.append(ControllerChild(argv, env, f"controller-{cid}").start())
+    if not client.wait_for_arms(c.start_timeout_s):
+        msg = (
+            f"controllers: not every arm is driven after {c.start_timeout_s} s "
+            f"({client.snapshot().fault})"
+        )
+        log.error(msg)
+        runtime.problems.append(msg)
+    else:
+        services.teleop.push_maps()
+        log.info("controllers running: %s", ", ".join(client.controllers()))
 
 
 def start_ui(settings: Settings, services: Any, runtime: Runtime) -> None:
@@ -88,6 +284,9 @@ def stop(runtime: Runtime, services: Any) -> None:
     if runtime.ui is not None:
         _quietly("ui.stop", runtime.ui.stop)
         runtime.ui = None
+    for child in runtime.children:
+        _quietly(f"{child.name}.stop", child.stop)
+    runtime.children.clear()
     if runtime.loop is not None:
         services.teleop.detach_loop()
         _quietly("loop.stop", runtime.loop.stop)

@@ -59,6 +59,53 @@ class ZenohSettings(BaseModel):
     gripper_joint: str = Field("gripper", description="Gripper joint name in joint_states.")
 
 
+class ControllerSettings(BaseModel):
+    """The controller process(es) and their Zenoh link; env: `REPLICA_CONTROLLER__CONNECT`."""
+
+    connect: list[str] = Field(
+        default_factory=list,
+        description="Zenoh endpoints of controllers running elsewhere (none: start a child).",
+    )
+    listen: list[str] = Field(
+        default_factory=list,
+        description="Endpoints the link listens on (serve: default a free loopback port).",
+    )
+    cell_key: str = Field(
+        "paper", pattern=r"^[A-Za-z0-9_\-]+$", description="The <cell> of the keys replica/<cell>/."
+    )
+    split: list[str] = Field(
+        default_factory=list,
+        description="Arms of each child controller, e.g. ['left_arm', 'right_arm'] for two "
+        "(none: one child drives every arm).",
+    )
+    in_process: bool = Field(
+        False, description="Run the control loop inside serve (no controller process)."
+    )
+    heartbeat_period_s: float = Field(0.05, gt=0, le=1, description="Server heartbeat period [s].")
+    server_timeout_s: float = Field(
+        0.2, gt=0, description="Heartbeat silence after which a controller stops its arms [s]."
+    )
+    lost_timeout_s: float = Field(
+        0.15, gt=0, description="State silence after which serve reports a controller lost [s]."
+    )
+    command_timeout_s: float = Field(
+        1.0, gt=0, description="How long a command waits for every controller's answer [s]."
+    )
+    state_rate_hz: float = Field(
+        50.0, gt=0, le=1000, description="Rate of each controller's decimated state key [Hz]."
+    )
+    sched_fifo_priority: int | None = Field(
+        10,
+        ge=1,
+        le=99,
+        description="SCHED_FIFO priority of a controller's loop thread "
+        "(where the process may; null: normal scheduling).",
+    )
+    start_timeout_s: float = Field(
+        30.0, gt=0, description="How long serve waits for its controllers to report [s]."
+    )
+
+
 class Settings(BaseSettings):
     """Everything replica can be told. Build it with `load_settings()`."""
 
@@ -101,6 +148,7 @@ class Settings(BaseSettings):
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     control: LoopSettings = Field(default_factory=LoopSettings)
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+    controller: ControllerSettings = Field(default_factory=ControllerSettings)
 
     @field_validator("api_token")
     @classmethod

@@ -140,7 +140,15 @@ class ControlLoop:
         self._feedforward: bool | None = None
         self._fault: tuple[Fault, str] | None = None
         self._target_seq = 0
+        #: input batches handed to the core so far, and the one behind the latest snapshot
+        self.inputs_taken = 0
+        self.published_take = 0
         self._snapshot = self.core.initial_snapshot(time.monotonic())
+
+    @property
+    def arm_names(self) -> tuple[str, ...]:
+        """The arms this loop drives."""
+        return self._names
 
     # ---------------------------------------------------------------- operator inputs
     def set_primary_target(
@@ -150,13 +158,13 @@ class ControlLoop:
         wxyz (4,); seq: the sender's sequence number (default: counted here); stamp_s: the
         sender's `time.time()` when it made the target. Raises TargetError for non-finite,
         non-unit, out-of-box or out-of-reach poses (the previous target stays)."""
+        # The velocity estimate needs the true spacing of the targets: the wall clock while the
+        # thread runs (ticks may be late), the loop's clock when stepped with run_ticks.
+        received = time.perf_counter() if self.running else self.core.loop_time_s
         # In a gap between ticks (see yield_to_ticks): targets stream in from other threads
         # (REST, the UI, a device) and must not hold the GIL when a tick is due.
         self.yield_to_ticks(clear_s=0.3e-3)
         p, q = self.core.check_target(position, wxyz)
-        # The velocity estimate needs the true spacing of the targets: the wall clock while the
-        # thread runs (ticks may be late), the loop's clock when stepped with run_ticks.
-        received = time.perf_counter() if self.running else self.core.loop_time_s
         with self._lock:
             self._target_seq = self._target_seq + 1 if seq is None else int(seq)
             self._target = TargetInput(p, q, self._target_seq, float(stamp_s), received)
@@ -444,6 +452,8 @@ class ControlLoop:
             feedforward, self._feedforward = self._feedforward, None
             fault, self._fault = self._fault, None
             listeners = list(self._listeners)
+            self.inputs_taken += 1
+            take = self.inputs_taken
         states = {}
         try:
             for robot in self._names:
@@ -483,6 +493,7 @@ class ControlLoop:
             self.core.fault_now(Fault.BACKEND, str(exc))
             self._send_zeros()
         self._snapshot = out.snapshot
+        self.published_take = take
         for callback in listeners:
             try:
                 callback(out.snapshot)

@@ -98,3 +98,113 @@ class LoopSnapshot:
     def primary(self) -> str:
         """Name of the primary arm."""
         return next(name for name, r in self.robots.items() if r.role == "primary")
+
+
+def _list(a: np.ndarray | None) -> list[float] | None:
+    return None if a is None else [float(v) for v in a]
+
+
+def _num(x: float) -> float | None:
+    """JSON has no NaN: None stands for it."""
+    return None if x != x else float(x)
+
+
+_ROBOT_ARRAYS = (
+    "target_position",
+    "target_wxyz",
+    "actual_position",
+    "actual_wxyz",
+    "joint_positions",
+)
+
+
+def snapshot_to_dict(snap: LoopSnapshot) -> dict[str, object]:
+    """A JSON-ready dict of `snap` (arrays as lists, NaN as None); `snapshot_from_dict` inverts
+    it. The controller's state payload (docs/controller.md)."""
+    robots = {}
+    for name, r in snap.robots.items():
+        d: dict[str, object] = {k: _list(getattr(r, k)) for k in _ROBOT_ARRAYS}
+        d.update(
+            role=r.role,
+            map_id=r.map_id,
+            speed_mps=float(r.speed_mps),
+            limited=bool(r.limited),
+            tracking_error_m=r.tracking_error_m,
+            fault=r.fault,
+            commanded_mps=float(r.commanded_mps),
+            gripper=_num(r.gripper),
+            map_blend=float(r.map_blend),
+            tracking=bool(r.tracking),
+        )
+        robots[name] = d
+    return {
+        "engaged": snap.engaged,
+        "estop": snap.estop,
+        "fault": snap.fault,
+        "fault_code": snap.fault_code,
+        "rate_hz": float(snap.rate_hz),
+        "tick_p50_ms": _num(snap.tick_p50_ms),
+        "tick_p99_ms": _num(snap.tick_p99_ms),
+        "deadline_misses": int(snap.deadline_misses),
+        "stamp_s": float(snap.stamp_s),
+        "seq": int(snap.seq),
+        "loop_time_s": float(snap.loop_time_s),
+        "speed_scale": float(snap.speed_scale),
+        "limited_by": snap.limited_by,
+        "last_tick_ms": float(snap.last_tick_ms),
+        "running": bool(snap.running),
+        "feedforward": bool(snap.feedforward),
+        "target_seq": int(snap.target_seq),
+        "target_stamp_s": _num(snap.target_stamp_s),
+        "target_received_s": _num(snap.target_received_s),
+        "robots": robots,
+    }
+
+
+def _arr(v: object) -> np.ndarray | None:
+    return None if v is None else frozen_array(np.asarray(v, dtype=float))
+
+
+def _nan(v: object) -> float:
+    return float("nan") if v is None else float(v)  # type: ignore[arg-type]
+
+
+def snapshot_from_dict(d: Mapping[str, object]) -> LoopSnapshot:
+    """The `LoopSnapshot` of a `snapshot_to_dict` dict (KeyError/TypeError on a bad one)."""
+    robots = {}
+    for name, r in dict(d["robots"]).items():  # type: ignore[call-overload]
+        robots[str(name)] = RobotSnapshot(
+            role=str(r["role"]),
+            map_id=r.get("map_id"),
+            **{k: _arr(r.get(k)) for k in _ROBOT_ARRAYS},
+            speed_mps=float(r.get("speed_mps") or 0.0),
+            limited=bool(r.get("limited")),
+            tracking_error_m=r.get("tracking_error_m"),
+            fault=r.get("fault"),
+            commanded_mps=float(r.get("commanded_mps") or 0.0),
+            gripper=_nan(r.get("gripper")),
+            map_blend=float(r.get("map_blend", 1.0)),
+            tracking=bool(r.get("tracking")),
+        )
+    return LoopSnapshot(
+        engaged=bool(d["engaged"]),
+        estop=bool(d["estop"]),
+        fault=d.get("fault"),  # type: ignore[arg-type]
+        rate_hz=float(d.get("rate_hz") or 0.0),  # type: ignore[arg-type]
+        tick_p99_ms=_nan(d.get("tick_p99_ms")),
+        deadline_misses=int(d.get("deadline_misses") or 0),  # type: ignore[call-overload]
+        stamp_s=float(d.get("stamp_s") or 0.0),  # type: ignore[arg-type]
+        seq=int(d.get("seq") or 0),  # type: ignore[call-overload]
+        robots=robots,
+        loop_time_s=float(d.get("loop_time_s") or 0.0),  # type: ignore[arg-type]
+        speed_scale=float(d.get("speed_scale", 1.0)),  # type: ignore[arg-type]
+        limited_by=d.get("limited_by"),  # type: ignore[arg-type]
+        tick_p50_ms=_nan(d.get("tick_p50_ms")),
+        last_tick_ms=float(d.get("last_tick_ms") or 0.0),  # type: ignore[arg-type]
+        running=bool(d.get("running")),
+        feedforward=bool(d.get("feedforward", True)),
+        fault_code=d.get("fault_code"),  # type: ignore[arg-type]
+        target_seq=int(d.get("target_seq", -1)),  # type: ignore[call-overload]
+        target_stamp_s=_nan(d.get("target_stamp_s")),
+        target_received_s=_nan(d.get("target_received_s")),
+    )

@@ -1,4 +1,5 @@
-"""`replica serve`: the REST API (uvicorn), the operator UI and the control loop.
+"""`replica serve`: the REST API (uvicorn), the operator UI and the control loop (a
+`replica controller` child process by default, see server/runtime.py).
 
 Prints the REST URL, the UI URL and, when it was just generated, the API token, once.
 SIGINT/SIGTERM shut down gracefully: requests finish, the loop stops the arms, the store
@@ -32,6 +33,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add("--zenoh-connect", action="append", metavar="EP", help="Zenoh endpoint to connect to")
     add("--zenoh-listen", action="append", metavar="EP", help="Zenoh endpoint to listen on")
     add("--zenoh-config", type=Path, metavar="FILE", help="Zenoh JSON5 configuration file")
+    add(
+        "--controller-connect",
+        action="append",
+        metavar="EP",
+        help="drive the controllers reachable at this Zenoh endpoint (default: start a child)",
+    )
     add("--log-level", choices=["debug", "info", "warning", "error"], help="log level")
 
 
@@ -61,6 +68,8 @@ def settings_from_args(args: argparse.Namespace) -> Any:
     zenoh = {k: v for k, v in zenoh.items() if v is not None}
     if zenoh:
         overrides["zenoh"] = zenoh
+    if getattr(args, "controller_connect", None):
+        overrides["controller"] = {"connect": args.controller_connect}
     try:
         return load_settings(**overrides)
     except ValidationError as exc:

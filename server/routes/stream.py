@@ -1,16 +1,29 @@
 """`WS /api/v1/stream`: the teleop state (follower targets, joint states, safety) pushed at
-`settings.stream_rate_hz` (>= 30 Hz). Auth: `Authorization: Bearer <token>` header, or
-`?token=<token>` for browsers, which cannot set WebSocket headers."""
+`settings.stream_rate_hz` (>= 30 Hz), and a streaming input for frontends: the same socket
+accepts
+
+    {"type": "target", "position": [x, y, z], "wxyz": [w, x, y, z], "seq": 17, "stamp_s": t}
+    {"type": "gripper", "robot": "left_arm", "closure": 0.5}
+    {"type": "clutch", "engaged": true}
+
+(`seq`, `stamp_s` optional: the sender's counter and `time.time()`), so a frontend needs no
+HTTP round trip per target. A refused message is answered with `{"type": "error", "for":
+<type>, "seq": ..., "field": ..., "code": ..., "message": ...}`; accepted ones only show in the
+state stream. Auth: `Authorization: Bearer <token>` header, or `?token=<token>` for browsers,
+which cannot set WebSocket headers."""
 
 from __future__ import annotations
 
 import json
+import math
 import time
+from typing import Any
 
 import anyio
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 from server.auth import token_matches
+from server.errors import InvalidInputError, ServerError
 from server.schemas import state_json
 
 router = APIRouter(tags=["stream"])
@@ -25,20 +38,97 @@ async def stream(ws: WebSocket) -> None:
         await ws.close(code=1008, reason="missing or invalid bearer token")
         return
     await ws.accept()
-    period_s = 1.0 / svc.settings.stream_rate_hz
-    next_s = time.monotonic()
     try:
-        while True:
-            if svc.teleop.loop is not None:  # a snapshot copy: cheap, no database
-                state = svc.teleop.state()
-            else:
-                state = await anyio.to_thread.run_sync(svc.teleop.state)
-            await ws.send_text(json.dumps({"type": "state", **state_json(state)}))
-            next_s += period_s
-            delay = next_s - time.monotonic()
-            if delay < -period_s:  # fell behind (slow client): skip, do not burst
-                next_s = time.monotonic()
-                delay = 0.0
-            await anyio.sleep(max(0.0, delay))
+        async with anyio.create_task_group() as tg:
+            tg.start_soon(_receive, ws, svc, tg.cancel_scope)
+            await _send_states(ws, svc)
     except (WebSocketDisconnect, RuntimeError):
         return
+
+
+async def _send_states(ws: WebSocket, svc: Any) -> None:
+    period_s = 1.0 / svc.settings.stream_rate_hz
+    next_s = time.monotonic()
+    while True:
+        if svc.teleop.loop is not None:  # a snapshot copy: cheap, no database
+            state = svc.teleop.state()
+        else:
+            state = await anyio.to_thread.run_sync(svc.teleop.state)
+        await ws.send_text(json.dumps({"type": "state", **state_json(state)}))
+        next_s += period_s
+        delay = next_s - time.monotonic()
+        if delay < -period_s:  # fell behind (slow client): skip, do not burst
+            next_s = time.monotonic()
+            delay = 0.0
+        await anyio.sleep(max(0.0, delay))
+
+
+async def _receive(ws: WebSocket, svc: Any, scope: Any) -> None:
+    try:
+        while True:
+            text = await ws.receive_text()
+            reply = await _handle(svc, text)
+            if reply is not None:
+                await ws.send_text(json.dumps(reply))
+    except (WebSocketDisconnect, RuntimeError):
+        scope.cancel()
+
+
+async def _handle(svc: Any, text: str) -> dict[str, Any] | None:
+    kind, seq = None, None
+    try:
+        try:
+            msg = json.loads(text)
+        except ValueError:
+            raise InvalidInputError("message: not JSON", field="message") from None
+        if not isinstance(msg, dict):
+            raise InvalidInputError("message: must be a JSON object", field="message")
+        kind, seq = msg.get("type"), msg.get("seq")
+        teleop = svc.teleop
+        if kind == "target":
+            seq = _optional_int(msg.get("seq"), "seq")
+            stamp = _optional_float(msg.get("stamp_s"), "stamp_s")
+            if "position" not in msg:
+                raise InvalidInputError("position: required", field="position")
+            # Publishing is microseconds: inline, no thread hop.
+            teleop.set_primary_target(msg["position"], msg.get("wxyz"), seq=seq, stamp_s=stamp)
+        elif kind == "gripper":
+            robot, closure = msg.get("robot"), msg.get("closure")
+            if not isinstance(robot, str):
+                raise InvalidInputError("robot: required, a robot name", field="robot")
+            await anyio.to_thread.run_sync(teleop.set_gripper, robot, closure)
+        elif kind == "clutch":
+            engaged = msg.get("engaged")
+            if not isinstance(engaged, bool):
+                raise InvalidInputError("engaged: required, true or false", field="engaged")
+            await anyio.to_thread.run_sync(teleop.engage if engaged else teleop.disengage)
+        else:
+            raise InvalidInputError(
+                f"type: {kind!r} is not one of target, gripper, clutch", field="type"
+            )
+    except ServerError as exc:
+        return {
+            "type": "error",
+            "for": kind,
+            "seq": seq,
+            "field": getattr(exc, "field", None),
+            "code": getattr(exc, "code", None),
+            "message": str(exc),
+        }
+    return None
+
+
+def _optional_int(value: Any, name: str) -> int | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise InvalidInputError(f"{name}: must be an integer >= 0", field=name)
+    return value
+
+
+def _optional_float(value: Any, name: str) -> float | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise InvalidInputError(f"{name}: must be a finite number", field=name)
+    return float(value)

@@ -4,9 +4,12 @@ target and which map drives which follower (with the map admission rule).
     disengaged --engage--> engaged --disengage--> disengaged
         any --estop--> estopped --reset--> disengaged   (engage refused while estopped)
 
-It works on its own (`loop: None` in the state; a follower's target is then the primary
-target through its map) and forwards every command to the control loop when one is
-attached; the loop's snapshot is then the source of truth for the state.
+With a controller attached (`sim.controller.ControllerClient`, or an in-process
+`sim.ControlLoop`) this service is a thin client: it checks the request, persists map
+assignments, and forwards; the state machine is the controller's alone and every state it
+returns is the controller's (a command's answer is the state after it took effect). Without
+one (`--no-loop`: `loop: None` in the state) it keeps a small state machine of its own so the
+API can be tried, and a follower's target is then the primary target through its map.
 """
 
 from __future__ import annotations
@@ -79,16 +82,7 @@ class TeleopService:
         with self._lock:
             self._loop = loop
             self._roles = dict(roles)
-            for robot, map_id in self.assignments().items():
-                if self._roles.get(robot) != "follower":
-                    log.warning(
-                        "map %s is assigned to '%s', not a follower of the cell", map_id, robot
-                    )
-                    continue
-                try:
-                    loop.set_follower_map(robot, self._maps.get_map(map_id), map_id=map_id)
-                except Exception as exc:  # a map the loop refuses must not stop the server
-                    log.warning("loop refused map %s for '%s': %s", map_id, robot, exc)
+        self.push_maps()
 
     def detach_loop(self) -> None:
         with self._lock:
@@ -125,8 +119,16 @@ class TeleopService:
             return self._own_state()
 
     # commands ----------------------------------------------------------------------------
-    def set_primary_target(self, position: Any, wxyz: Any = None) -> Pose:
-        """Where the primary gripper should be, in the primary workspace frame."""
+    def set_primary_target(
+        self,
+        position: Any,
+        wxyz: Any = None,
+        *,
+        seq: int | None = None,
+        stamp_s: float | None = None,
+    ) -> Pose:
+        """Where the primary gripper should be, in the primary workspace frame. seq, stamp_s:
+        the sender's sequence number and `time.time()` stamp (latency is measured from it)."""
         pos = check_position(position, "position")
         quat = IDENTITY_WXYZ if wxyz is None else check_wxyz(wxyz, "wxyz")
         lo, hi = np.asarray(self.config.box_lo_m), np.asarray(self.config.box_hi_m)
@@ -136,55 +138,102 @@ class TeleopService:
                 field="position",
                 code="outside_workspace",
             )
-        with self._lock:
+        target = Pose(position=pos, wxyz=quat)
+        loop = self._loop
+        if loop is not None:
+            # No lock: a target must never wait behind a command that is being answered.
             if self._is_estopped():
                 raise ConflictError(
                     "e-stop is active: reset before sending targets", code="estop_active"
                 )
-            if self._loop is not None:
-                self._forward(self._loop.set_primary_target, np.asarray(pos), np.asarray(quat))
-            self._target = Pose(position=pos, wxyz=quat)
-            return self._target
+            self._forward(
+                loop.set_primary_target,
+                np.asarray(pos),
+                np.asarray(quat),
+                seq=seq,
+                stamp_s=float("nan") if stamp_s is None else float(stamp_s),
+            )
+            self._target = target  # what this server last sent (for the UI's gizmo)
+            return target
+        with self._lock:
+            if self._estop:
+                raise ConflictError(
+                    "e-stop is active: reset before sending targets", code="estop_active"
+                )
+            self._target = target
+            return target
 
     def engage(self) -> TeleopState:
-        with self._lock:
-            if self._is_estopped():
-                raise ConflictError("e-stop is active: reset before engaging", code="estop_active")
-            fault = self._current_fault()
-            if fault is not None:
-                raise ConflictError(f"fault: {fault}; reset before engaging", code="fault")
-            if self._loop is not None:
-                self._forward(self._loop.engage)
-                self._settle(lambda snap: snap.engaged or snap.fault is not None)
-            self._engaged = True
-            return self.state()
+        if self._is_estopped():
+            raise ConflictError("e-stop is active: reset before engaging", code="estop_active")
+        fault = self._current_fault()
+        if fault is not None:
+            raise ConflictError(f"fault: {fault}; reset before engaging", code="fault")
+        return self._command("engage", lambda snap: snap.engaged or snap.fault is not None)
 
     def disengage(self) -> TeleopState:
-        with self._lock:
-            if self._loop is not None:
-                self._forward(self._loop.disengage)
-                self._settle(lambda snap: not snap.engaged)
-            self._engaged = False
-            return self.state()
+        return self._command("disengage", lambda snap: not snap.engaged)
 
     def estop(self) -> TeleopState:
-        with self._lock:
-            if self._loop is not None:
-                self._forward(self._loop.estop)
-                self._settle(lambda snap: snap.estop)
-            self._estop = True
-            self._engaged = False
-            return self.state()
+        return self._command("estop", lambda snap: snap.estop)
 
     def reset(self) -> TeleopState:
         """Clear the e-stop and any fault; the clutch stays disengaged."""
+        return self._command("reset", lambda snap: not snap.estop)
+
+    def set_gripper(self, robot: str, closure: Any) -> TeleopState:
+        """Gripper of `robot`: closure in [0, 1] (0 open, 1 closed)."""
+        check_name(robot, "robot")
+        if robot not in self.roles():
+            raise NotFoundError(f"robot '{robot}' is not part of the cell", field="robot")
+        if isinstance(closure, bool) or not isinstance(closure, int | float):
+            raise InvalidInputError("closure: must be a number in [0, 1]", field="closure")
+        if not 0.0 <= float(closure) <= 1.0:
+            raise InvalidInputError(f"closure: {closure} is outside [0, 1]", field="closure")
+        loop = self._loop
+        if loop is None:
+            raise ConflictError("gripper: no control loop runs (start with --loop)", code="no_loop")
+        if self._is_estopped():
+            raise ConflictError(
+                "e-stop is active: reset before moving grippers", code="estop_active"
+            )
+        self._forward(loop.set_gripper, robot, float(closure))
+        return self.state()
+
+    def push_maps(self) -> None:
+        """Hand the persisted follower maps to the controllers (after one (re)started)."""
+        loop, roles = self._loop, self._roles
+        if loop is None or roles is None:
+            return
+        for robot, map_id in self.assignments().items():
+            if roles.get(robot) != "follower":
+                log.warning("map %s is assigned to '%s', not a follower of the cell", map_id, robot)
+                continue
+            try:
+                loop.set_follower_map(robot, self._maps.get_map(map_id), map_id=map_id)
+            except Exception as exc:  # a map the loop refuses must not stop the server
+                log.warning("loop refused map %s for '%s': %s", map_id, robot, exc)
+
+    def push_maps_soon(self) -> None:
+        """`push_maps` on a thread of its own (callable from Zenoh's callback thread)."""
+        threading.Thread(target=self.push_maps, name="replica-push-maps", daemon=True).start()
+
+    def _command(self, op: str, done: Callable[[Any], bool]) -> TeleopState:
+        loop = self._loop
+        if loop is not None:
+            self._forward(getattr(loop, op))
+            if not getattr(loop, "answers_after_effect", False):
+                self._settle(done)  # an in-process loop applies commands on its next tick
+            return self.state()
         with self._lock:
-            if self._loop is not None:
-                self._forward(self._loop.reset)
-                self._settle(lambda snap: not snap.estop)
-            self._estop = False
-            self._fault = None
-            self._engaged = False
+            if op == "engage":
+                self._engaged = True
+            elif op == "disengage":
+                self._engaged = False
+            elif op == "estop":
+                self._estop, self._engaged = True, False
+            else:
+                self._estop, self._fault, self._engaged = False, None, False
             return self.state()
 
     def assign_map(self, robot: str, map_id: int | None, *, force: bool = False) -> TeleopState:
@@ -207,11 +256,11 @@ class TeleopService:
             fitted = None
             if map_id is not None:
                 fitted = self._admit(robot, map_id, force=force)
-            if self._loop is not None:
-                self._forward(
-                    self._loop.set_follower_map, robot, fitted, map_id=map_id, force=force
-                )
-                self._settle(lambda snap: _map_id_of(snap, robot) == map_id)
+            loop = self._loop
+            if loop is not None:
+                self._forward(loop.set_follower_map, robot, fitted, map_id=map_id, force=force)
+                if not getattr(loop, "answers_after_effect", False):
+                    self._settle(lambda snap: _map_id_of(snap, robot) == map_id)
             now = self._clock()
             with self._store.transaction() as conn:
                 if map_id is None:
@@ -376,7 +425,6 @@ class TeleopService:
                 limited=bool(rs.limited),
                 fault=getattr(rs, "fault", None),
             )
-        self._engaged, self._estop, self._fault = bool(snap.engaged), bool(snap.estop), snap.fault
         return TeleopState(
             engaged=bool(snap.engaged),
             estop=bool(snap.estop),
