@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 STARTUP_WAIT_S = 3.0
 
@@ -70,13 +70,15 @@ def build_backend(settings: Settings, cell: object) -> RobotBackend:
     raise SettingsError(f"backend: unknown backend '{settings.backend}' (use mujoco or zenoh)")
 
 
-def zenoh_link_config(connect: list[str], listen: list[str]) -> ZenohConfig:
-    """The server <-> controller link: a peer on the given endpoints, scouting off."""
+def zenoh_link_config(
+    connect: list[str], listen: list[str], mode: Literal["peer", "router"] = "peer"
+) -> ZenohConfig:
+    """The server <-> controller link on the given endpoints, scouting off."""
     from sim.errors import BackendError
     from sim.zenoh_backend import ZenohConfig
 
     try:
-        return ZenohConfig(mode="peer", connect=tuple(connect), listen=tuple(listen))
+        return ZenohConfig(mode=mode, connect=tuple(connect), listen=tuple(listen))
     except BackendError as exc:
         from server.errors import SettingsError
 

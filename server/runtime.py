@@ -179,10 +179,16 @@ def child_env(settings: Settings) -> dict[str, str]:
     """This server's effective settings for a child, as `REPLICA_*` variables."""
     env = dict(os.environ)
     env.pop("REPLICA_CONFIG", None)  # everything it said is in the variables below
+    for key in list(env):
+        if key.startswith(("REPLICA_CONTROL", "REPLICA_ZENOH")):
+            del env[key]  # nested ones (REPLICA_CONTROLLER__LISTEN) would override the JSON
     env["REPLICA_BACKEND"] = settings.backend
     env["REPLICA_LOG_LEVEL"] = settings.log_level
-    for name in ("control", "zenoh", "controller"):
+    for name in ("control", "zenoh"):
         env[f"REPLICA_{name.upper()}"] = getattr(settings, name).model_dump_json()
+    # The child's link endpoints are its flags; serve's own would collide with them.
+    link_free = settings.controller.model_copy(update={"listen": [], "connect": []})
+    env["REPLICA_CONTROLLER"] = link_free.model_dump_json()
     env["REPLICA_DATA_DIR"] = str(settings.data_dir)
     return env
 
@@ -239,11 +245,13 @@ def start_controllers(settings: Settings, services: Any, runtime: Runtime) -> No
         link = zenoh_link_config(connect=c.connect, listen=c.listen)
     else:
         listen = list(c.listen) or [f"tcp/127.0.0.1:{free_port()}"]
-        link = zenoh_link_config(connect=[], listen=listen)
+        # A router: anything else that connects here (a recorder, a second UI, a test) sees
+        # the children's keys too.
+        link = zenoh_link_config(connect=[], listen=listen, mode="router")
     client = ControllerClient(cell, client_config(settings, link)).start()
     runtime.loop = client
     roles = {arm.name: arm.role for arm in cell.arms}
-    services.teleop.attach_loop(client, roles)
+    services.teleop.attach_loop(client, roles, push_maps=False)  # once they are up
     client.on_controller_up(lambda cid: services.teleop.push_maps_soon())
     if not c.connect:
         run_dir = Path(settings.data_dir) / "run"

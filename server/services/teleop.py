@@ -76,13 +76,14 @@ class TeleopService:
     def loop(self) -> Any:
         return self._loop
 
-    def attach_loop(self, loop: Any, roles: Mapping[str, str]) -> None:
+    def attach_loop(self, loop: Any, roles: Mapping[str, str], *, push_maps: bool = True) -> None:
         """Drive `loop` from now on; `roles`: robot -> "primary" | "follower" (the cell's).
         Persisted follower maps are handed to the loop (refused ones are logged)."""
         with self._lock:
             self._loop = loop
             self._roles = dict(roles)
-        self.push_maps()
+        if push_maps:
+            self.push_maps()
 
     def detach_loop(self) -> None:
         with self._lock:

@@ -259,8 +259,8 @@ class ControllerClient:
             raise _ERRORS.get(kind, ControllerError)(text)
         missing = sorted(expected - set(replies))
         if strict and (missing or not replies):
-            who = ", ".join(missing) if missing else "no controller"
-            raise ControllerError(f"{op}: {who} did not answer within {timeout_s} s")
+            who = ", ".join(missing) + " did" if missing else "no controller did"
+            raise ControllerError(f"{op}: {who} not answer within {timeout_s} s")
         return self.snapshot()
 
     # ------------------------------------------------------------------ state

@@ -8,9 +8,10 @@ holds a liveliness token. No web request shares its process, so none can delay a
 Safety across the process boundary:
 - e-stop: the command's callback sends zero velocity to every arm at once (Zenoh's thread),
   before the tick that latches it;
-- server heartbeat: once a server has been heard, `server_timeout_s` without a heartbeat (or
-  the server's liveliness token leaving) stops every arm: fault `SERVER_SILENT`, latched until
-  a reset, so a restarted server finds the controller disengaged with the reason shown.
+- server heartbeat: while engaged, `server_timeout_s` without a heartbeat stops every arm, and
+  so does the last server's liveliness token leaving (a killed server, engaged or not): fault
+  `SERVER_SILENT`, latched until a reset, so a restarted server finds the controller
+  disengaged with the reason shown.
 """
 
 from __future__ import annotations
@@ -222,6 +223,7 @@ class ControllerNode:
             self._pending.append((self.loop.inputs_taken, query))
 
     def _apply(self, msg: dict[str, Any]) -> None:
+        self._last_heartbeat = time.monotonic()  # a command is proof of the server's life
         op = msg.get("op")
         loop = self.loop
         if op == "estop":
@@ -268,7 +270,8 @@ class ControllerNode:
     def _publish(self, snap: LoopSnapshot) -> None:
         now = time.monotonic()
         if (
-            self._server_seen
+            snap.engaged  # disengaged arms are stopping anyway; a busy server start is no trip
+            and self._server_seen
             and not self._silent_tripped
             and now - self._last_heartbeat > self.config.server_timeout_s
         ):

@@ -151,18 +151,15 @@ def test_estop_stops_the_twin_from_any_tab(clear, tabs):
     assert not stack.ui.control.may_command(watcher.client_id)
     watcher.get_by_role("button", name="E-STOP", exact=True).click()
     wait_for(lambda: stack.snapshot().estop, 5, "the e-stop")
-    backend = stack.services.runtime.backend
 
+    # The twin runs in the controller process: its measured state comes with the snapshot.
     def still() -> bool:
-        return all(
-            np.max(np.abs(backend.read_state(r).velocities)) < 1e-3
-            for r in ("left_arm", "right_arm")
-        )
+        return all(stack.snapshot().robots[r].speed_mps < 1e-3 for r in ("left_arm", "right_arm"))
 
     wait_for(still, 5, "the twin to stop")
-    q0 = backend.read_state("left_arm").positions.copy()
+    q0 = np.array(stack.snapshot().robots["left_arm"].joint_positions)
     watcher.wait_for_timeout(500)
-    np.testing.assert_allclose(backend.read_state("left_arm").positions, q0, atol=1e-4)
+    np.testing.assert_allclose(stack.snapshot().robots["left_arm"].joint_positions, q0, atol=1e-4)
     assert not stack.snapshot().engaged
     engage = driver.get_by_role("button", name="Engage", exact=True)
     wait_for(lambda: engage.is_disabled(), 10, "Engage to be disabled")
