@@ -276,9 +276,33 @@ def _estops(c: Any, watch: _Watch | None, n: int) -> dict[str, Any]:
                     zero.append((max(sent) - t0) * 1e3)
                     break
                 time.sleep(0.002)
+    link_rtt, link_zero = [], []
+    if watch is not None:
+        # The same from any Zenoh client of the link, without the HTTP server in the path.
+        for _ in range(n):
+            c.post("/api/v1/teleop/reset")
+            c.post("/api/v1/teleop/engage")
+            time.sleep(0.2)
+            t0 = time.time()
+            replies = list(
+                watch.session.get(
+                    "replica/*/controller/*/command", payload='{"op": "estop"}', timeout=2.0
+                )
+            )
+            link_rtt.append((time.time() - t0) * 1e3)
+            sent = []
+            for r in replies:
+                with contextlib.suppress(Exception):
+                    sent.append(json.loads(r.ok.payload.to_bytes())["estop_sent_s"])
+            if sent and min(sent) >= t0:
+                link_zero.append((max(sent) - t0) * 1e3)
     c.post("/api/v1/teleop/reset")
     c.post("/api/v1/teleop/engage")
     return {
+        "estop_link_ms_p50": _pct(link_rtt, 50),
+        "estop_link_ms_p99": _pct(link_rtt, 99),
+        "estop_link_to_zero_ms_p50": _pct(link_zero, 50),
+        "estop_link_to_zero_ms_p99": _pct(link_zero, 99),
         "estop_http_ms_p50": _pct(rtt, 50),
         "estop_http_ms_p99": _pct(rtt, 99),
         "estop_to_zero_ms_p50": _pct(zero, 50),
@@ -444,6 +468,9 @@ def _scale(args: Any) -> dict[str, Any]:
         th = threading.Thread(target=stream, daemon=True)
         th.start()
         time.sleep(0.5)
+        # A controller busy building its model may have gone quiet for a moment at start:
+        # the latched CONTROLLER_LOST needs the reset an operator would do.
+        client.reset()
         client.engage()
         time.sleep(2.0)
         a = client.states()
@@ -451,6 +478,8 @@ def _scale(args: Any) -> dict[str, Any]:
         b = client.states()
         stop.set()
         th.join()
+        for _ in range(3):  # the stream thread must see no closed publisher
+            time.sleep(0.05)
         per = {}
         for cid, sb in b.items():
             sa = a[cid]
@@ -530,6 +559,8 @@ def run(args: argparse.Namespace) -> int:
                 r.get("estop_to_zero_ms_p50"),
                 r.get("estop_to_zero_ms_p99"),
                 r.get("estop_http_ms_p99"),
+                r.get("estop_link_to_zero_ms_p99"),
+                r.get("estop_link_ms_p99"),
                 r["evaluations_per_s"],
             ]
             for r in results["phases"]
@@ -537,11 +568,17 @@ def run(args: argparse.Namespace) -> int:
         headers = [
             "phase", "ticks/s", "miss/s", "miss %", "floor %", "tick p99", "PUT p50", "PUT p99",
             "tgt->cmd p50", "tgt->cmd p99", "estop->0 p50", "estop->0 p99", "estop http p99",
-            "eval/s",
+            "link estop->0 p99", "link estop p99", "eval/s",
         ]  # fmt: skip
         print(format_table(headers, rows, f"bench load ({results['mode']}), ms"))
+        write_json(args.json, "load", results)  # the scale run below may fail on its own
     if args.scale or args.scale_only:
-        results["scale"] = _scale(args)
+        try:
+            results["scale"] = _scale(args)
+        except Exception as exc:  # recorded, not lost with the phases above
+            results["scale"] = {"error": f"{type(exc).__name__}: {exc}"}
+            write_json(args.json, "load", results)
+            raise
         srows = [
             [cid, v["arms"], v["ticks_per_s"], v["misses_per_s"], 100 * (v["miss_rate"] or 0),
              v["tick_p50_ms"], v["tick_p99_ms"], v["fault"]]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
+import anyio
 from fastapi import APIRouter, Depends, Path
 
 from server.routes.deps import AUTH, errors, services
@@ -22,11 +23,22 @@ def get_state(svc: Svc) -> TeleopStateOut:
     return TeleopStateOut.of(svc.teleop.state())
 
 
+def _inline(svc: Services) -> bool:
+    # A controller process answers in microseconds (a publish) or a few milliseconds (a
+    # query): run on the event loop, never queued behind the thread pool. An in-process loop
+    # may wait for a gap between its ticks: off the event loop.
+    return bool(getattr(svc.teleop.loop, "answers_after_effect", False))
+
+
 @router.put("/primary-target", operation_id="set_primary_target", responses=errors(409, 422))
-def set_primary_target(body: TargetIn, svc: Svc) -> TeleopStateOut:
+async def set_primary_target(body: TargetIn, svc: Svc) -> TeleopStateOut:
     """Where the primary gripper should go (primary workspace frame, inside the box)."""
-    svc.teleop.set_primary_target(body.position, body.wxyz)
-    return TeleopStateOut.of(svc.teleop.state())
+
+    def put() -> TeleopStateOut:
+        svc.teleop.set_primary_target(body.position, body.wxyz)
+        return TeleopStateOut.of(svc.teleop.state())
+
+    return put() if _inline(svc) else await anyio.to_thread.run_sync(put)
 
 
 @router.post("/engage", operation_id="engage", responses=errors(409))
@@ -42,9 +54,11 @@ def disengage(svc: Svc) -> TeleopStateOut:
 
 
 @router.post("/estop", operation_id="estop", responses=errors(409))
-def estop(svc: Svc) -> TeleopStateOut:
+async def estop(svc: Svc) -> TeleopStateOut:
     """Emergency stop: every arm stops; only `reset` clears it."""
-    return TeleopStateOut.of(svc.teleop.estop())
+    if _inline(svc):  # no wait for a free worker thread: the e-stop goes out now
+        return TeleopStateOut.of(svc.teleop.estop())
+    return TeleopStateOut.of(await anyio.to_thread.run_sync(svc.teleop.estop))
 
 
 @router.post("/reset", operation_id="reset", responses=errors(409))

@@ -20,6 +20,7 @@ import contextlib
 import json
 import logging
 import math
+import os
 import threading
 import time
 from collections import deque
@@ -110,6 +111,7 @@ class ControllerNode:
         self._session: Any = None
         self._declared: list[Any] = []
         self._lock = threading.Lock()
+        self._local = threading.local()
         self._pending: list[tuple[int, Any]] = []  # (inputs taken when queued, query)
         self._latency = _Latency(self.config.latency_window)
         self._last_heartbeat = -math.inf
@@ -170,7 +172,20 @@ class ControllerNode:
         self.stop()
 
     # ------------------------------------------------------------------ Zenoh callbacks
+    def _boost(self) -> None:
+        """Give Zenoh's callback thread the loop thread's SCHED_FIFO class: while it runs
+        Python it holds the GIL, and a normal thread preempted there would hold the loop up
+        (priority inversion)."""
+        local = self._local
+        if getattr(local, "boosted", False) or not self.loop.sched_fifo:
+            return
+        local.boosted = True
+        fifo = self.loop.config.sched_fifo_priority
+        with contextlib.suppress(OSError, AttributeError, TypeError):
+            os.sched_setscheduler(threading.get_native_id(), os.SCHED_FIFO, os.sched_param(fifo))
+
     def _on_target(self, sample: Any) -> None:
+        self._boost()
         try:
             seq, stamp, p, q = decode_target(bytes(sample.payload.to_bytes()))
             self.loop.set_primary_target(p, q, seq=seq, stamp_s=stamp)
@@ -179,6 +194,7 @@ class ControllerNode:
             self.targets_rejected += 1
 
     def _on_heartbeat(self, sample: Any) -> None:
+        self._boost()
         self._last_heartbeat = time.monotonic()
         self._server_seen = True
 
@@ -196,6 +212,7 @@ class ControllerNode:
             self._server_seen = True
 
     def _on_command(self, query: Any) -> None:
+        self._boost()
         try:
             payload = query.payload
             msg = json.loads(bytes(payload.to_bytes()) if payload is not None else b"{}")

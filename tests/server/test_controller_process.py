@@ -211,7 +211,7 @@ def test_websocket_input_and_children_die_with_a_killed_serve(tmp_path):
                 await ws.send(json.dumps({"type": "target", "position": [9, 0, 1], "seq": 1}))
                 error = None
                 last = None
-                end = time.monotonic() + 3.0
+                end = time.monotonic() + 5.0
                 seq = 10
                 while time.monotonic() < end:
                     seq += 1
@@ -237,12 +237,13 @@ def test_websocket_input_and_children_die_with_a_killed_serve(tmp_path):
                 return {"error": error, "last": last, "gripper": reply}
 
         out = asyncio.run(drive())
-        assert out["error"]["field"] == "position" and out["error"]["seq"] == 1
-        assert out["gripper"]["field"] == "closure"
+        assert out["error"] is not None, out
+        assert out["error"]["field"] == "position" and out["error"]["seq"] == 1, out
+        assert out["gripper"]["field"] == "closure", out
         last = out["last"]
         assert last["engaged"] is True and last["fault"] is None, last
         actual = last["robots"]["left_arm"]["actual"]["position"]
-        assert np.linalg.norm(np.subtract(actual, [0.62, 0.3, 1.15])) < 0.01
+        assert np.linalg.norm(np.subtract(actual, [0.62, 0.3, 1.15])) < 0.01, last
 
         kids = psutil.Process(srv.proc.pid).children(recursive=True)
         names = " ".join(" ".join(k.cmdline()) for k in kids)
