@@ -130,7 +130,9 @@ def start_loop(settings: Settings, services: Any, runtime: Runtime) -> None:
     runtime.cell = cell_for(settings)
     runtime.backend = build_backend(settings, runtime.cell)
     try:
-        runtime.loop = sim.ControlLoop(runtime.cell, runtime.backend, loop_config(settings))
+        fifo = settings.controller.sched_fifo_priority
+        config = loop_config(settings, sched_fifo_priority=fifo)
+        runtime.loop = sim.ControlLoop(runtime.cell, runtime.backend, config)
         runtime.loop.start()
     except BaseException:
         runtime.backend.close()

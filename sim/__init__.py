@@ -11,9 +11,13 @@ from typing import TYPE_CHECKING, Any
 
 from sim.backend import JointState, RobotBackend
 from sim.errors import AdmissionError, BackendError, SimError, TargetError
+from sim.faults import Fault
 
 if TYPE_CHECKING:
     from sim.config import ArmConfig, CellConfig, paper_cell
+    from sim.controller.client import ControllerClient
+    from sim.controller.node import ControllerNode
+    from sim.core import ControlCore, StepInputs, StepOutput
     from sim.loop import ControlLoop
     from sim.loop_config import LoopConfig
     from sim.mujoco_backend import MujocoBackend
@@ -27,6 +31,11 @@ _LAZY: dict[str, str] = {
     "CellConfig": "sim.config",
     "paper_cell": "sim.config",
     "ControlLoop": "sim.loop",
+    "ControlCore": "sim.core",
+    "StepInputs": "sim.core",
+    "StepOutput": "sim.core",
+    "ControllerClient": "sim.controller.client",
+    "ControllerNode": "sim.controller.node",
     "LoopConfig": "sim.loop_config",
     "MujocoBackend": "sim.mujoco_backend",
     "RobotSim": "sim.robot_sim",
@@ -54,7 +63,11 @@ __all__ = [
     "ArmConfig",
     "BackendError",
     "CellConfig",
+    "ControlCore",
     "ControlLoop",
+    "ControllerClient",
+    "ControllerNode",
+    "Fault",
     "JointState",
     "LoopConfig",
     "LoopSnapshot",
@@ -64,6 +77,8 @@ __all__ = [
     "RobotSimConfig",
     "RobotSnapshot",
     "SimError",
+    "StepInputs",
+    "StepOutput",
     "TargetError",
     "ZenohBackend",
     "ZenohConfig",

@@ -18,12 +18,24 @@ def test_flags_map_into_settings(tmp_path, monkeypatch):
         "--backend", "zenoh",
         "--zenoh-connect", "tcp/127.0.0.1:7447", "--zenoh-connect", "tcp/127.0.0.1:7448",
         "--zenoh-listen", "tcp/127.0.0.1:7450",
+        "--controller-connect", "tcp/127.0.0.1:7460",
     )  # fmt: skip
     s = settings_from_args(args)
     assert (s.host, s.port, s.ui_port, s.data_dir) == ("0.0.0.0", 0, 9001, tmp_path)
     assert (s.ui, s.loop, s.demo, s.backend) == (False, False, False, "zenoh")
     assert s.zenoh.connect == ["tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448"]
     assert s.zenoh.listen == ["tcp/127.0.0.1:7450"]
+    assert s.controller.connect == ["tcp/127.0.0.1:7460"]  # no child: drive that controller
+
+
+def test_controller_command_refuses_unknown_arms(capsys):
+    from server.cli import main
+
+    assert main(["controller", "--arms", "left_arm,nose"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        "replica: error: --arms: ['nose'] are not arms of the cell ['left_arm', 'right_arm']"
+    ]
 
 
 def test_unset_flags_fall_through_to_env_and_toml(tmp_path, monkeypatch):
