@@ -381,7 +381,7 @@ def _phase(name: str, srv: _Serve, watch: _Watch | None, args: Any, map_id: int)
             row.update(_estops(c, watch, args.estops))
         if args.floor_s > 0:
             work = (first["tick_p50_ms"] or 0.3) / 1e3
-            fifo = None if args.in_process else 10
+            fifo = 10  # the loop's class in both layouts (controller.sched_fifo_priority)
             row["machine_floor"] = _floor(work, 500.0, args.floor_s, fifo)
     stop.set()
     results: dict[str, Any] = {"put": [], "eval": 0, "reader": 0, "ws": None}
