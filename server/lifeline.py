@@ -16,8 +16,28 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 
 _PR_SET_PDEATHSIG = 1
+
+
+def on_parent_death() -> Callable[[], None] | None:
+    """A `preexec_fn` for `subprocess.Popen` (None off Linux): the child gets SIGTERM when the
+    thread that started it ends (PR_SET_PDEATHSIG survives exec); for children of long-lived
+    threads. `prctl` is looked up here, in the parent: between fork and exec the child only
+    calls it (no dlopen, whose locks another thread may have held at the fork)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    sig = int(signal.SIGTERM)
+
+    def preexec() -> None:
+        prctl(_PR_SET_PDEATHSIG, sig, 0, 0, 0)
+
+    return preexec
 
 
 def die_with(pid: int, sig: int = signal.SIGTERM, grace_s: float = 3.0) -> None:

@@ -214,8 +214,12 @@ class ControllerChild:
         return self
 
     def _supervise(self) -> None:
+        from server.lifeline import on_parent_death
+
         while not self._stop.is_set():
-            self.proc = subprocess.Popen(self.argv, env=self.env, stdin=subprocess.DEVNULL)
+            self.proc = subprocess.Popen(
+                self.argv, env=self.env, stdin=subprocess.DEVNULL, preexec_fn=on_parent_death()
+            )
             self._started.set()
             code = self.proc.wait()
             if self._stop.is_set():

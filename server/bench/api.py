@@ -116,6 +116,8 @@ class Server:
 
 def start_server(*extra: str, timeout_s: float = 180.0) -> Server:
     """`replica serve --no-ui --port 0` in a temporary data folder; waits until ready."""
+    from server.lifeline import on_parent_death
+
     data_dir = Path(tempfile.mkdtemp(prefix="replica-bench-"))
     token = secrets.token_urlsafe(24)
     env = {**os.environ, "REPLICA_API_TOKEN": token}
@@ -127,6 +129,7 @@ def start_server(*extra: str, timeout_s: float = 180.0) -> Server:
         stderr=subprocess.STDOUT,
         text=True,
         cwd=Path(__file__).resolve().parents[2],
+        preexec_fn=on_parent_death(),  # no orphan server when the bench is killed
     )
     server = Server(url="", token=token, proc=proc, data_dir=data_dir)
     lines: list[str] = []

@@ -196,8 +196,15 @@ class _Serve:
             "REPLICA_CONTROLLER__LISTEN": json.dumps([link]),
             "REPLICA_CONTROLLER__IN_PROCESS": "true" if in_process else "false",
         }
+        from server.lifeline import on_parent_death
+
         self.proc = subprocess.Popen(
-            args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+            args,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            preexec_fn=on_parent_death(),
         )
         self.url = self.ui_url = ""
         assert self.proc.stdout is not None
@@ -433,6 +440,7 @@ class _Browser:
 
 # ---------------------------------------------------------------- scale: 16 arms, 2 processes
 def _scale(args: Any) -> dict[str, Any]:
+    from server.lifeline import on_parent_death
     from server.runtime import cell_to_json, free_port
     from sim.config import CellConfig, arm_at
     from sim.controller.client import ClientConfig, ControllerClient
@@ -451,7 +459,7 @@ def _scale(args: Any) -> dict[str, Any]:
     for i, (g, ep) in enumerate(zip(groups, eps, strict=True)):
         cmd = [sys.executable, "-m", "server.cli", "controller", "--cell", str(tmp / "cell.json")]
         cmd += ["--arms", g, "--id", f"s{i}", "--listen", ep, "--parent-pid", str(os.getpid())]
-        procs.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL))
+        procs.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, preexec_fn=on_parent_death()))
     cfg = ClientConfig(zenoh=ZenohConfig(connect=tuple(eps)), command_timeout_s=5.0)
     client = ControllerClient(cell, cfg).start()
     try:

@@ -53,8 +53,15 @@ def robot_sim_process(
 
     cmd = [sys.executable, "-m", "server.cli", "robot-sim", "--robots", robots]
     cmd += ["--zenoh-listen", endpoint, *extra]
+    from server.lifeline import on_parent_death
+
     proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ)
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=dict(os.environ),
+        preexec_fn=on_parent_death(),  # no orphan robot-sim when the bench is killed
     )
     try:
         _wait_ready(proc, ready_timeout_s)

@@ -8,9 +8,10 @@ each controller's state after the command took effect. `snapshot()` merges the c
 latest states into one `LoopSnapshot` (no shadow state machine: the controllers' is the only
 one).
 
-A controller that leaves (its liveliness token goes: a process killed, a link cut) or whose
-state stops for `lost_timeout_s` is a `CONTROLLER_LOST` fault in the snapshot, latched until a
-reset that finds every arm of the cell driven again. The client sends the server heartbeat.
+A controller that leaves (its liveliness token goes: a process killed, a link cut) is a
+`CONTROLLER_LOST` fault in the snapshot, latched until a reset that finds every arm of the
+cell driven again; one whose state stops for `lost_timeout_s` is the same fault while the
+silence lasts. The client sends the server heartbeat.
 """
 
 from __future__ import annotations
@@ -267,18 +268,16 @@ class ControllerClient:
     def snapshot(self) -> LoopSnapshot:
         """The cell's state: every live controller's latest, merged (see module docstring)."""
         now = time.monotonic()
+        silent = None
         with self._lock:
             remotes = [r for r in self._remotes.values() if r.snapshot is not None]
             for r in self._remotes.values():
-                if (
-                    r.alive
-                    and now - r.received_s > self.config.lost_timeout_s
-                    and (r.snapshot is not None)
-                ):
-                    self._lose(
-                        r.id, f"controller '{r.id}' sent no state for {now - r.received_s:.3f} s"
-                    )
-            lost = self._lost
+                age = now - r.received_s
+                if r.alive and r.snapshot is not None and age > self.config.lost_timeout_s:
+                    # Shown while it lasts; only the liveliness token leaving latches (a busy
+                    # machine may hold a live controller's state back for a moment).
+                    silent = silent or f"controller '{r.id}' sent no state for {age:.3f} s"
+            lost = self._lost or silent
         robots: dict[str, RobotSnapshot] = {}
         snaps = [r.snapshot for r in remotes if r.alive and r.snapshot is not None]
         for s in snaps:
