@@ -11,7 +11,6 @@ from hypothesis import strategies as st
 
 import mapping
 from mapping import _kernels, quat
-from mapping import _kernels_cdiff as kc
 from mapping.certified import Certificate, CertifiedMap, fit_cdiff, position_numpy
 from tests.mapping.conftest import swirl_map
 
@@ -123,7 +122,7 @@ def test_lipschitz_bound_is_an_upper_bound(seed: int, K: int, sigma: float) -> N
     rng = np.random.default_rng(seed)
     C = rng.uniform(0.0, 0.5, (K, 3))
     W = rng.normal(0.0, 0.05, (K, 3))
-    upper, seen, _ = kc.kernels()["lipschitz_bound"](C, W, sigma, 0.25, 0.0, 60_000)
+    upper, seen, _ = _kernels.cdiff().lipschitz_bound(C, W, sigma, 0.25, 0.0, 60_000)
     assert seen <= upper * (1 + 1e-9)
     X = np.concatenate(
         [
@@ -320,15 +319,15 @@ def test_fast_and_numpy_paths_agree() -> None:
     finally:
         _kernels.set_enabled(True)
     # the plain-Python kernels compute the same as the compiled ones
-    py, jit = kc.python_kernels(), kc.kernels()
+    py, jit = _kernels.python(_kernels.cdiff()), _kernels.cdiff()
     Yp, Jp = np.empty((5, 3)), np.empty((5, 3, 3))
-    py["eval_points"](X[:5], m.M, m.b, m.Sw, m.C, m.W, m.c2, True, Yp, Jp)
+    py.eval_points(X[:5], m.M, m.b, m.Sw, m.C, m.W, m.c2, True, Yp, Jp)
     np.testing.assert_allclose(Yp, Y_ref[:5], atol=1e-12)
     np.testing.assert_allclose(Jp, J_ref[:5], atol=1e-12)
     rng = np.random.default_rng(2)
     C, W = rng.uniform(0, 0.3, (3, 3)), rng.normal(0, 0.05, (3, 3))
-    a = py["lipschitz_bound"](C, W, 0.1, 0.5, 0.0, 5000)
-    b = jit["lipschitz_bound"](C, W, 0.1, 0.5, 0.0, 5000)
+    a = py.lipschitz_bound(C, W, 0.1, 0.5, 0.0, 5000)
+    b = jit.lipschitz_bound(C, W, 0.1, 0.5, 0.0, 5000)
     np.testing.assert_allclose(a[:2], b[:2], rtol=1e-12)
     assert position_numpy is not None
 
@@ -458,7 +457,8 @@ def test_ring_swirl_is_volume_preserving_and_within_its_bound(seed: int) -> None
 
 
 def test_ring_swirl_turns_the_pair_onto_its_goals() -> None:
-    from mapping.certified import _ring_swirl, swirl_numpy
+    from mapping.cdiff.reference import swirl_numpy
+    from mapping.cdiff.swirls import _ring_swirl
 
     rng = np.random.default_rng(11)
     Q = rng.uniform(0.1, 0.6, (7, 3))
@@ -473,7 +473,7 @@ def test_ring_swirl_turns_the_pair_onto_its_goals() -> None:
 
 @pytest.mark.parametrize("columns", [10, 11])
 def test_old_swirl_rows_load_with_their_profile(columns: int) -> None:
-    from mapping.certified import _best_swirl, as_swirls, swirl_gradient_bound
+    from mapping.cdiff.swirls import _best_swirl, as_swirls, swirl_gradient_bound
 
     rng = np.random.default_rng(5)
     src = np.array(
@@ -515,7 +515,7 @@ def test_a_certificate_that_does_not_match_its_swirls_is_refused() -> None:
 
 
 def test_trimmed_rigid_ignores_a_swapped_pair() -> None:
-    from mapping.certified import _trimmed_rigid
+    from mapping.cdiff.search import _trimmed_rigid
 
     rng = np.random.default_rng(2)
     src = rng.uniform(0.1, 0.6, (8, 3))
