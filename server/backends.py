@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 STARTUP_WAIT_S = 3.0
 
@@ -68,3 +68,18 @@ def build_backend(settings: Settings, cell: object) -> RobotBackend:
     from server.errors import SettingsError
 
     raise SettingsError(f"backend: unknown backend '{settings.backend}' (use mujoco or zenoh)")
+
+
+def zenoh_link_config(
+    connect: list[str], listen: list[str], mode: Literal["peer", "router"] = "peer"
+) -> ZenohConfig:
+    """The server <-> controller link on the given endpoints, scouting off."""
+    from sim.errors import BackendError
+    from sim.zenoh_backend import ZenohConfig
+
+    try:
+        return ZenohConfig(mode=mode, connect=tuple(connect), listen=tuple(listen))
+    except BackendError as exc:
+        from server.errors import SettingsError
+
+        raise SettingsError(f"controller: {exc}") from None

@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("server.commands.record", "record an episode on a running server"),
     "export": ("server.commands.export", "export recorded episodes (LeRobot v3)"),
     "replay": ("server.commands.replay", "replay a recorded arm's path on the twin"),
+    "controller": ("server.commands.controller", "run the control loop of a cell as a Zenoh node"),
 }
 
 # bench suite -> (module, one-line help)
@@ -33,6 +34,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "capture": ("server.bench.capture", "AprilTag detection time and keypoint accuracy"),
     "ui": ("server.bench.ui", "control loop rate with browsers on the operator UI"),
     "record": ("server.bench.record", "recording at 500 Hz with 1 + 3 arms: drops, misses, bytes"),
+    "load": ("server.bench.load", "serve + controller under web load: misses, PUT, WS, e-stop"),
 }
 
 

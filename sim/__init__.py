@@ -11,10 +11,14 @@ from typing import TYPE_CHECKING, Any
 
 from sim.backend import JointState, RobotBackend
 from sim.errors import AdmissionError, BackendError, SimError, TargetError
+from sim.faults import Fault
 
 if TYPE_CHECKING:
     from sim.cell_file import CellFileError
     from sim.config import ArmConfig, Box, CellConfig, load_cell, paper_cell
+    from sim.controller.client import ControllerClient
+    from sim.controller.node import ControllerNode
+    from sim.core import ControlCore, StepInputs, StepOutput
     from sim.loop import ControlLoop
     from sim.loop_config import LoopConfig
     from sim.mujoco_backend import MujocoBackend
@@ -31,6 +35,11 @@ _LAZY: dict[str, str] = {
     "Box": "sim.config",
     "CellFileError": "sim.cell_file",
     "ControlLoop": "sim.loop",
+    "ControlCore": "sim.core",
+    "StepInputs": "sim.core",
+    "StepOutput": "sim.core",
+    "ControllerClient": "sim.controller.client",
+    "ControllerNode": "sim.controller.node",
     "LoopConfig": "sim.loop_config",
     "MujocoBackend": "sim.mujoco_backend",
     "RobotSim": "sim.robot_sim",
@@ -60,7 +69,11 @@ __all__ = [
     "Box",
     "CellConfig",
     "CellFileError",
+    "ControlCore",
     "ControlLoop",
+    "ControllerClient",
+    "ControllerNode",
+    "Fault",
     "JointState",
     "LoopConfig",
     "LoopSnapshot",
@@ -70,6 +83,8 @@ __all__ = [
     "RobotSimConfig",
     "RobotSnapshot",
     "SimError",
+    "StepInputs",
+    "StepOutput",
     "TargetError",
     "ZenohBackend",
     "ZenohConfig",

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
+import anyio
 from fastapi import APIRouter, Depends, Path
 
 from server.accounts import Role
@@ -24,16 +25,27 @@ def get_state(svc: Svc) -> TeleopStateOut:
     return TeleopStateOut.of(svc.teleop.state())
 
 
+def _inline(svc: Services) -> bool:
+    # A controller process answers in microseconds (a publish) or a few milliseconds (a
+    # query): run on the event loop, never queued behind the thread pool. An in-process loop
+    # may wait for a gap between its ticks: off the event loop.
+    return bool(getattr(svc.teleop.loop, "answers_after_effect", False))
+
+
 @router.put(
     "/primary-target",
     operation_id="set_primary_target",
     responses=errors(409, 422),
     dependencies=command(AuditAction.TARGET_SOURCE),
 )
-def set_primary_target(body: TargetIn, svc: Svc) -> TeleopStateOut:
+async def set_primary_target(body: TargetIn, svc: Svc) -> TeleopStateOut:
     """Where the primary gripper should go (primary workspace frame, inside the box)."""
-    svc.teleop.set_primary_target(body.position, body.wxyz)
-    return TeleopStateOut.of(svc.teleop.state())
+
+    def put() -> TeleopStateOut:
+        svc.teleop.set_primary_target(body.position, body.wxyz)
+        return TeleopStateOut.of(svc.teleop.state())
+
+    return put() if _inline(svc) else await anyio.to_thread.run_sync(put)
 
 
 @router.post(
@@ -64,9 +76,11 @@ def disengage(svc: Svc) -> TeleopStateOut:
     responses=errors(409),
     dependencies=command(AuditAction.ESTOP, Role.OBSERVER),
 )
-def estop(svc: Svc) -> TeleopStateOut:
+async def estop(svc: Svc) -> TeleopStateOut:
     """Emergency stop: every arm stops; only `reset` clears it."""
-    return TeleopStateOut.of(svc.teleop.estop())
+    if _inline(svc):  # no wait for a free worker thread: the e-stop goes out now
+        return TeleopStateOut.of(svc.teleop.estop())
+    return TeleopStateOut.of(await anyio.to_thread.run_sync(svc.teleop.estop))
 
 
 @router.post(
