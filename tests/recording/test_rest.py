@@ -68,7 +68,7 @@ async def test_an_episode_has_every_channel_at_the_loop_rate(tmp_path):
     # Every tick between start and stop, nothing lost: the loop's rate itself.
     first = raw.messages["/loop"][0][1]["seq"]
     assert seq0 <= first <= seq_started  # recording from a tick during the start request
-    assert frames == raw.messages["/loop"][-1][1]["seq"] - first + 1 <= seq1 - seq0
+    assert frames == raw.messages["/loop"][-1][1]["seq"] - first + 1 <= seq1 - seq0 + 1
     ticks_per_s = frames / done["duration_s"]
     for topic in topics(("left_arm", "right_arm")):
         if topic == "/events":
