@@ -18,6 +18,7 @@ from server import runtime as rt
 from server.auth import resolve_token
 from server.http_errors import install_error_handlers
 from server.middleware import BodyLimit
+from server.security import Security
 from server.services import (
     MapService,
     MapServiceConfig,
@@ -26,7 +27,7 @@ from server.services import (
     TeleopService,
     WorkspaceService,
 )
-from server.settings import Settings
+from server.settings import Settings, cell_of
 from server.store import Store
 
 log = logging.getLogger(__name__)
@@ -38,6 +39,7 @@ ROUTERS = (
     "server.routes.workspaces",
     "server.routes.maps",
     "server.routes.teleop",
+    "server.routes.cell",
     "server.routes.recordings",
 )
 
@@ -47,7 +49,11 @@ def build_services(settings: Settings) -> Services:
     token, _ = resolve_token(settings)
     store = Store(settings.db_path)
     workspaces = WorkspaceService(store)
-    box_lo, box_hi = tuple(settings.control.workspace_lo_m), tuple(settings.control.workspace_hi_m)
+    # The types only (no MuJoCo): `replica serve` and the loop check the models.
+    cell = cell_of(settings, check=False)
+    # Maps are fitted over the primary's workspace box, and primary targets must lie in it.
+    box = cell.primary.box_or(settings.control.workspace_lo_m, settings.control.workspace_hi_m)
+    box_lo, box_hi = box.lo_m, box.hi_m
     maps = MapService(
         store,
         workspaces,
@@ -65,13 +71,13 @@ def build_services(settings: Settings) -> Services:
         workspaces,
         maps,
         TeleopConfig(
-            primary_robot=settings.primary_robot,
+            primary_robot=cell.primary.name,
             box_lo_m=box_lo,
             box_hi_m=box_hi,
             max_gradient=settings.control.max_gradient,
         ),
     )
-    runtime = rt.Runtime()
+    runtime = rt.Runtime(cell=cell)
     from server.recording.wiring import build_recordings
 
     return Services(
@@ -93,10 +99,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
         settings = load_settings()
     services = build_services(settings)
+    security = Security.build(settings, services.store, services.token)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         services.store.open()
+        security.open()
         # Evaluations run mapping's numba kernels in this process: load them off the event
         # loop now rather than on the first request.
         import threading
@@ -114,11 +122,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             services.recordings.open()
             if settings.ui:
                 rt.start_ui(settings, services, services.runtime)
+                if services.runtime.ui is not None:
+                    from server import ui_proxy
+
+                    ui_proxy.attach(app, services.runtime.ui)
             yield
         finally:
+            ui_http = getattr(app.state, "ui_http", None)
+            if ui_http is not None:
+                await ui_http.aclose()
             services.recordings.close()
             rt.stop(services.runtime, services)
             fit_pool.shutdown()
+            security.close()
             services.store.close()
 
     app = FastAPI(
@@ -129,10 +145,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         separate_input_output_schemas=False,
     )
     app.state.services = services
+    app.state.security = security
     install_error_handlers(app)
-    from server.routes import health, stream
+    from server import ui_proxy
+    from server.routes import access, health, stream
 
     app.include_router(health.router)
+    app.include_router(ui_proxy.router)
+    app.include_router(access.router, prefix=API_PREFIX)
     app.include_router(stream.router, prefix=API_PREFIX)
     for module in ROUTERS:
         app.include_router(importlib.import_module(module).router, prefix=API_PREFIX)

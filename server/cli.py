@@ -1,5 +1,5 @@
-"""The `replica` command line: `serve`, `bench <suite>`, `robot-sim`, `record`, `export`,
-`replay`.
+"""The `replica` command line: `serve`, `bench <suite>`, `robot-sim`, `users`, `record`,
+`export`, `replay`.
 
 Each command lives in its own module with `configure(parser)` and `run(args) -> int`, imported
 only when that command runs, so `replica --help` stays fast and light.
@@ -18,6 +18,7 @@ from mapping.errors import ReplicaError
 COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("server.commands.serve", "run the REST API, the operator UI and the control loop"),
     "robot-sim": ("server.commands.robot_sim", "simulate arms behind Zenoh (a robot-side peer)"),
+    "users": ("server.commands.users", "add, list, remove accounts and set their roles"),
     "record": ("server.commands.record", "record an episode on a running server"),
     "export": ("server.commands.export", "export recorded episodes (LeRobot v3)"),
     "replay": ("server.commands.replay", "replay a recorded arm's path on the twin"),

@@ -45,6 +45,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--browsers", default="0,1,3", help="comma-separated browser counts (default 0,1,3)"
     )
     parser.add_argument("--seconds", type=float, default=10.0, help="window per setting [s]")
+    parser.add_argument(
+        "--cell", type=Path, default=None, metavar="FILE", help="cell file (default: the paper's)"
+    )
     parser.add_argument("--warmup", type=float, default=3.0, help="settling time [s]")
     parser.add_argument("--radius", type=float, default=0.05, help="target circle radius [m]")
     parser.add_argument(
@@ -86,7 +89,7 @@ def _wait(predicate: Any, timeout_s: float, what: str) -> None:
 class _Stack:
     """create_app served by uvicorn on a free loopback port, in a thread."""
 
-    def __init__(self, data_dir: Path, ui: bool = True) -> None:
+    def __init__(self, data_dir: Path, ui: bool = True, cell: Path | None = None) -> None:
         import uvicorn
 
         from server.app import create_app
@@ -99,11 +102,18 @@ class _Stack:
             api_token="bench-ui-token-0123456789abcdef",
             log_level="warning",
             ui=ui,
+            cell=cell,
         )
         self.ui = ui
         self.app = create_app(settings)
         self.server = uvicorn.Server(
-            uvicorn.Config(self.app, host="127.0.0.1", port=0, log_level="warning")
+            uvicorn.Config(
+                self.app,
+                host="127.0.0.1",
+                port=0,
+                log_level="warning",
+                ws_per_message_deflate=False,  # as `replica serve`
+            )
         )
         self.thread = threading.Thread(target=self.server.run, name="bench-ui-server", daemon=True)
 
@@ -115,7 +125,15 @@ class _Stack:
         services = self.app.state.services
         if services.runtime.loop is None or (self.ui and services.runtime.ui is None):
             raise RuntimeError(f"bench ui: loop or UI missing: {services.runtime.problems}")
+        port = self.server.servers[0].sockets[0].getsockname()[1]
+        self.base_url = f"http://127.0.0.1:{port}"
         return services
+
+    def login(self) -> dict[str, Any]:
+        """A session cookie of an operator account, for a browser on the UI (`/ui/`)."""
+        from server.ui_proxy import browser_session
+
+        return browser_session(self.app, self.base_url, "bench", "operator")
 
     def __exit__(self, *exc: object) -> None:
         self.server.should_exit = True
@@ -219,7 +237,7 @@ def run(args: argparse.Namespace) -> int:
         sys.setswitchinterval(args.switch_interval)
     if args.baseline:
         with tempfile.TemporaryDirectory(prefix="replica-bench-ui-") as tmp:
-            with _Stack(Path(tmp), ui=False) as svc:
+            with _Stack(Path(tmp), ui=False, cell=args.cell) as svc:
                 svc.teleop.set_primary_target(CENTRE_M.tolist(), DOWN_WXYZ)
                 svc.teleop.engage()
                 with _Driver(svc.teleop, args.radius):
@@ -227,11 +245,14 @@ def run(args: argparse.Namespace) -> int:
                     results.append({"browsers": "no UI", **_measure(svc, args.seconds)})
                 svc.teleop.disengage()
             print(f"bench ui: no UI: {results[-1]['ticks_per_s']:.1f} ticks/s", flush=True)
-    with tempfile.TemporaryDirectory(prefix="replica-bench-ui-") as tmp, _Stack(Path(tmp)) as svc:
+    with (
+        tempfile.TemporaryDirectory(prefix="replica-bench-ui-") as tmp,
+        (stack := _Stack(Path(tmp), cell=args.cell)) as svc,
+    ):
         svc.teleop.set_primary_target(CENTRE_M.tolist(), DOWN_WXYZ)
         svc.teleop.engage()
         with _Driver(svc.teleop, args.radius):
-            browsers = _Browsers(svc.runtime.ui, _viewport(args.viewport), args.browser_nice)
+            browsers = _Browsers(svc.runtime.ui, _viewport(args.viewport), args.browser_nice, stack)
             try:
                 for n in counts:
                     browsers.resize(n)
@@ -301,13 +322,14 @@ def _viewport(text: str) -> dict[str, int]:
 class _Browsers:
     """Separate chromium processes, each with one UI tab."""
 
-    def __init__(self, ui: Any, viewport: dict[str, int], nice: int = 0) -> None:
+    def __init__(self, ui: Any, viewport: dict[str, int], nice: int = 0, stack: Any = None) -> None:
         from playwright.sync_api import sync_playwright
 
         self._viewport, self._nice = viewport, nice
         if not Path(CHROMIUM).exists():
             raise SystemExit(f"bench ui: {CHROMIUM} is not installed (Debian package chromium)")
         self._ui = ui
+        self._stack = stack
         self._pw = sync_playwright().start()
         self._open: list[Any] = []
 
@@ -321,7 +343,9 @@ class _Browsers:
             )
             self._open.append(browser)
             page = browser.new_page(viewport=self._viewport)
-            page.goto(self._ui.url, timeout=60_000)
+            # Through the login proxy, as an operator's browser reaches it.
+            page.context.add_cookies([self._stack.login()])
+            page.goto(f"{self._stack.base_url}/ui/", timeout=60_000)
             _wait(lambda b=before: len(self._ui.server.get_clients()) > b, 60, "the tab")
             if self._nice:
                 _renice_browsers(self._nice)

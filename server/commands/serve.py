@@ -25,6 +25,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add("--ui-port", type=int, help="operator UI port (default 8080)")
     add("--data-dir", type=Path, help="database and token folder (default ./data)")
     add("--config", type=Path, help="TOML settings file")
+    add("--cell", type=Path, metavar="FILE", help="cell file (TOML; default: the paper's cell)")
     add("--no-ui", action="store_true", help="do not start the operator UI")
     add("--no-loop", action="store_true", help="do not start the control loop and backend")
     add("--no-demo", action="store_true", help="do not preload the demo cell on first start")
@@ -32,6 +33,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add("--zenoh-connect", action="append", metavar="EP", help="Zenoh endpoint to connect to")
     add("--zenoh-listen", action="append", metavar="EP", help="Zenoh endpoint to listen on")
     add("--zenoh-config", type=Path, metavar="FILE", help="Zenoh JSON5 configuration file")
+    add("--tls-cert", type=Path, metavar="FILE", help="TLS certificate (PEM): serve HTTPS/WSS")
+    add("--tls-key", type=Path, metavar="FILE", help="TLS private key (PEM) of --tls-cert")
     add("--log-level", choices=["debug", "info", "warning", "error"], help="log level")
 
 
@@ -47,8 +50,11 @@ def settings_from_args(args: argparse.Namespace) -> Any:
         "ui_port": args.ui_port,
         "data_dir": args.data_dir,
         "config": args.config,
+        "cell": getattr(args, "cell", None),
         "backend": args.backend,
         "log_level": args.log_level,
+        "tls_cert": getattr(args, "tls_cert", None),
+        "tls_key": getattr(args, "tls_key", None),
         "ui": False if args.no_ui else None,
         "loop": False if args.no_loop else None,
         "demo": False if args.no_demo else None,
@@ -90,8 +96,10 @@ def run(args: argparse.Namespace) -> int:
 
     from server.app import create_app
     from server.auth import resolve_token, token_path
+    from server.settings import cell_of
 
     settings = settings_from_args(args)
+    cell_of(settings)  # a bad cell file stops here, before anything starts (exit 2)
     logging.basicConfig(
         level=settings.log_level.upper(),
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
@@ -101,6 +109,7 @@ def run(args: argparse.Namespace) -> int:
     sock = bind_socket(settings.host, settings.port)
     host, port = sock.getsockname()[:2]
     shown = f"[{host}]" if ":" in host else host
+    scheme = "https" if settings.tls else "http"
     config = uvicorn.Config(
         app,
         log_level=settings.log_level,
@@ -108,6 +117,11 @@ def run(args: argparse.Namespace) -> int:
         lifespan="on",
         timeout_graceful_shutdown=5,
         ws_ping_interval=20,
+        # The UI proxy relays Viser's large scene messages; deflating them costs more CPU
+        # than it saves on a LAN (Viser turns compression off for the same reason).
+        ws_per_message_deflate=False,
+        ssl_certfile=settings.tls_cert,
+        ssl_keyfile=settings.tls_key,
     )
     server = uvicorn.Server(config)
 
@@ -118,19 +132,25 @@ def run(args: argparse.Namespace) -> int:
             return
         rt = app.state.services.runtime
         lines = [
-            f"replica: REST http://{shown}:{port}/api/v1  (OpenAPI http://{shown}:{port}/docs)"
+            f"replica: REST {scheme}://{shown}:{port}/api/v1"
+            f"  (OpenAPI {scheme}://{shown}:{port}/docs)"
         ]
         if not settings.ui:
             lines.append("replica: UI   off (--no-ui)")
         else:
-            lines.append(f"replica: UI   {rt.ui_url or 'not started (see the log)'}")
+            ui = f"{scheme}://{shown}:{port}/ui/" if rt.ui is not None else None
+            lines.append(f"replica: UI   {ui or 'not started (see the log)'}")
         if not settings.loop:
             lines.append("replica: loop off (--no-loop)")
         elif rt.loop is None:
             lines.append("replica: loop not started (see the log)")
         if generated:
-            lines.append(f"replica: API token {token}")
+            lines.append(f"replica: API token {token}  (the admin account's)")
             lines.append(f"replica: (stored in {token_path(settings)}, mode 0600; shown only now)")
+            lines.append(
+                "replica: add people with `replica users add NAME --role operator`"
+                " (docs/security.md)"
+            )
         elif settings.api_token:
             lines.append("replica: API token from REPLICA_API_TOKEN")
         else:

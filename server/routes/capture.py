@@ -20,7 +20,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from server import camera_store as cs
 from server.errors import InvalidInputError, NotFoundError
-from server.routes.deps import AUTH, errors, services
+from server.routes.deps import ADMIN, AUTH, errors, services
+from server.schemas import TAG_ID_PATTERN, Name, documented_as
 from server.services import Services
 from server.validation import NAME_PATTERN
 from sim.capture import (
@@ -45,6 +46,14 @@ _TWINS_LOCK = threading.Lock()
 
 
 # tag maps --------------------------------------------------------------------------------
+TagIds = Annotated[
+    dict[Annotated[str, Field(pattern=TAG_ID_PATTERN)], Name],
+    Field(min_length=1, max_length=587, json_schema_extra={"additionalProperties": False}),
+]
+TagSize = Annotated[float, Field(allow_inf_nan=False, ge=0.001, le=2.0)]
+Offset = Annotated[list[Num], Field(min_length=3, max_length=3)]
+
+
 class TagMapIn(BaseModel):
     """Which AprilTag (36h11 id) marks which keypoint; several tags may mark one keypoint."""
 
@@ -60,9 +69,14 @@ class TagMapIn(BaseModel):
             ]
         },
     )
-    tags: dict[str, str] = Field(description="Tag id (as a string) -> keypoint name.")
-    tag_size_m: Num = Field(description="Side of the tag's black square [m].")
-    offset_m: list[Num] = Field(
+    # Documented tightly; checked by TagMap.create, whose messages name the problem.
+    tags: Annotated[dict[str, Any], documented_as(TagIds)] = Field(
+        description="Tag id (as a string) -> keypoint name."
+    )
+    tag_size_m: Annotated[Num, documented_as(TagSize)] = Field(
+        description="Side of the tag's black square [m]."
+    )
+    offset_m: Annotated[list[Num], documented_as(Offset)] = Field(
         default_factory=lambda: [0.0, 0.0, 0.0],
         description="Keypoint in each tag's frame (x right, y up, z out of the tag) [m].",
     )
@@ -107,14 +121,20 @@ def get_tag_map(name: WsName, svc: Svc) -> TagMapOut:
     return TagMapOut.of(name, tm)
 
 
-@router.put("/{name}/tags", operation_id="put_tag_map", responses=errors(404, 422))
+@router.put(
+    "/{name}/tags", operation_id="put_tag_map", dependencies=ADMIN, responses=errors(404, 422)
+)
 def put_tag_map(name: WsName, body: TagMapIn, svc: Svc) -> TagMapOut:
     tm = _tag_map(body.tags, body.tag_size_m, body.offset_m)
     return TagMapOut.of(name, cs.put_tag_map(svc.store, name, tm))
 
 
 @router.delete(
-    "/{name}/tags", status_code=204, operation_id="delete_tag_map", responses=errors(404, 422)
+    "/{name}/tags",
+    status_code=204,
+    operation_id="delete_tag_map",
+    dependencies=ADMIN,
+    responses=errors(404, 422),
 )
 def delete_tag_map(name: WsName, svc: Svc) -> Response:
     cs.delete_tag_map(svc.store, name)
@@ -232,14 +252,12 @@ def _twin_frames(
     """Render the twin's cameras with the arms where the loop has them (home without one)."""
     from sim.capture import TwinCapture
 
-    # Keyed by the runtime's cell object (None: no loop, the paper's cell).
+    # Keyed by the runtime's cell object (the settings' cell, with or without a loop).
     key = svc.runtime.cell
     with _TWINS_LOCK:
         entry = _TWINS.get(id(key))
         if entry is None or entry[0] is not key:
-            from sim import paper_cell
-
-            entry = (key, TwinCapture(key if key is not None else paper_cell()))
+            entry = (key, TwinCapture(key))
             _TWINS[id(key)] = entry
     twin = entry[1]
     joints = None
@@ -259,6 +277,7 @@ def _twin_frames(
 @router.post(
     "/{name}/capture",
     operation_id="capture_keypoints",
+    dependencies=ADMIN,
     responses=errors(404, 422),
     openapi_extra={"description": __doc__},
 )

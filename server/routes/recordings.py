@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from server.errors import ConflictError
 from server.recording import Recording, RecordingService
-from server.routes.deps import AUTH, errors, services
+from server.routes.deps import AUTH, OPERATOR, errors, services
 from server.services import Services
 
 router = APIRouter(prefix="/recordings", tags=["recordings"], dependencies=AUTH)
@@ -73,7 +73,13 @@ def _service(svc: Services) -> RecordingService:
     return rec
 
 
-@router.post("", operation_id="start_recording", status_code=201, responses=errors(404, 409, 422))
+@router.post(
+    "",
+    operation_id="start_recording",
+    dependencies=OPERATOR,
+    status_code=201,
+    responses=errors(404, 409, 422),
+)
 def start(body: StartIn, svc: Svc) -> RecordingOut:
     """Start an episode: every tick of the loop, for the named arms, into one MCAP file."""
     return RecordingOut.of(_service(svc).start(body.name, body.task, body.robots))
@@ -89,23 +95,44 @@ def get(rec_id: Id, svc: Svc) -> RecordingOut:
     return RecordingOut.of(_service(svc).get(rec_id))
 
 
-@router.post("/{rec_id}/stop", operation_id="stop_recording", responses=errors(404, 409))
+@router.post(
+    "/{rec_id}/stop",
+    operation_id="stop_recording",
+    dependencies=OPERATOR,
+    responses=errors(404, 409),
+)
 def stop(rec_id: Id, svc: Svc) -> RecordingOut:
     return RecordingOut.of(_service(svc).stop(rec_id))
 
 
-@router.post("/{rec_id}/keep", operation_id="keep_recording", responses=errors(404, 409))
+@router.post(
+    "/{rec_id}/keep",
+    operation_id="keep_recording",
+    dependencies=OPERATOR,
+    responses=errors(404, 409),
+)
 def keep(rec_id: Id, svc: Svc) -> RecordingOut:
     return RecordingOut.of(_service(svc).keep(rec_id))
 
 
-@router.post("/{rec_id}/discard", operation_id="discard_recording", responses=errors(404))
+@router.post(
+    "/{rec_id}/discard",
+    operation_id="discard_recording",
+    dependencies=OPERATOR,
+    responses=errors(404),
+)
 def discard(rec_id: Id, svc: Svc) -> RecordingOut:
     """Throw the take away (stops it if it runs); its file is deleted."""
     return RecordingOut.of(_service(svc).discard(rec_id))
 
 
-@router.delete("/{rec_id}", operation_id="delete_recording", status_code=204, responses=errors(404))
+@router.delete(
+    "/{rec_id}",
+    operation_id="delete_recording",
+    dependencies=OPERATOR,
+    status_code=204,
+    responses=errors(404),
+)
 def delete(rec_id: Id, svc: Svc) -> Response:
     _service(svc).delete(rec_id)
     return Response(status_code=204)

@@ -44,6 +44,7 @@ class Stack:
 
     services: Any
     base_url: str
+    app: Any = None
 
     @property
     def ui(self) -> Any:
@@ -74,15 +75,16 @@ class Stack:
         wait_for(lambda: not self.snapshot().estop, 5, "the loop to reset")
 
 
-@pytest.fixture(scope="package")
-def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+@contextlib.contextmanager
+def running_stack(data_dir: Path, **settings: Any) -> Iterator[Stack]:
+    """A replica stack on free loopback ports (settings beyond the tests' defaults given)."""
     import uvicorn
 
     from server.app import create_app
     from server.settings import load_settings
 
-    settings = load_settings(
-        data_dir=tmp_path_factory.mktemp("replica-ui"),
+    options = dict(
+        data_dir=data_dir,
         port=0,
         ui_port=0,
         api_token=TOKEN,
@@ -91,8 +93,16 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         ui=True,
         log_level="warning",
     )
-    app = create_app(settings)
-    config = uvicorn.Config(app, host="127.0.0.1", port=0, log_level="warning", lifespan="on")
+    options.update(settings)
+    app = create_app(load_settings(**options))
+    config = uvicorn.Config(
+        app,
+        host="127.0.0.1",
+        port=0,
+        log_level="warning",
+        lifespan="on",
+        ws_per_message_deflate=False,  # as `replica serve`
+    )
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, name="uvicorn-web-tests", daemon=True)
     thread.start()
@@ -104,10 +114,16 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         services = app.state.services
         assert services.runtime.ui is not None, services.runtime.problems
         assert services.runtime.loop is not None, services.runtime.problems
-        yield Stack(services=services, base_url=f"http://127.0.0.1:{port}")
+        yield Stack(services=services, base_url=f"http://127.0.0.1:{port}", app=app)
     finally:
         server.should_exit = True
         thread.join(timeout=30)
+
+
+@pytest.fixture(scope="package")
+def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    with running_stack(tmp_path_factory.mktemp("replica-ui")) as s:
+        yield s
 
 
 @pytest.fixture(scope="package")
@@ -126,13 +142,19 @@ def browser() -> Iterator[Any]:
             instance.close()
 
 
-def _open_tab(browser: Any, stack: Stack, contexts: list[Any]) -> Any:
+def open_tab(
+    browser: Any, stack: Stack, contexts: list[Any], account: tuple[str, str] = ("olga", "operator")
+) -> Any:
+    """A logged-in UI tab (through the login proxy on the REST port) in a new context."""
+    from server.ui_proxy import browser_session
+
     before = set(stack.ui.server.get_clients())
     context = browser.new_context(viewport={"width": 1100, "height": 720})
     contexts.append(context)
+    context.add_cookies([browser_session(stack.app, stack.base_url, *account)])
     page = context.new_page()
     page.set_default_timeout(30_000)
-    page.goto(stack.ui.url, timeout=60_000)
+    page.goto(f"{stack.base_url}/ui/", timeout=60_000)
     page.get_by_role("button", name="E-STOP", exact=True).wait_for(state="visible", timeout=60_000)
     new = wait_for(lambda: set(stack.ui.server.get_clients()) - before, 30, "the tab to connect")
     page.client_id = next(iter(new))
@@ -147,7 +169,7 @@ def tabs(browser: Any, stack: Stack) -> Iterator[tuple[Any, Any]]:
     viser client into a software-rendered browser is the slowest step of these tests."""
     contexts: list[Any] = []
     try:
-        yield _open_tab(browser, stack, contexts), _open_tab(browser, stack, contexts)
+        yield open_tab(browser, stack, contexts), open_tab(browser, stack, contexts)
     finally:
         for context in contexts:
             # A browser already gone must not hide the test's result.
