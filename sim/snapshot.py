@@ -128,6 +128,8 @@ _ROBOT_ARRAYS = (
     "actual_position",
     "actual_wxyz",
     "joint_positions",
+    "joint_velocities",
+    "command_velocities",
 )
 
 
@@ -148,6 +150,7 @@ def snapshot_to_dict(snap: LoopSnapshot) -> dict[str, object]:
             gripper=_num(r.gripper),
             map_blend=float(r.map_blend),
             tracking=bool(r.tracking),
+            gripper_command=_num(r.gripper_command),
         )
         robots[name] = d
     return {
@@ -170,6 +173,10 @@ def snapshot_to_dict(snap: LoopSnapshot) -> dict[str, object]:
         "target_seq": int(snap.target_seq),
         "target_stamp_s": _num(snap.target_stamp_s),
         "target_received_s": _num(snap.target_received_s),
+        "operator_position": _list(snap.operator_position),
+        "operator_wxyz": _list(snap.operator_wxyz),
+        "operator_source": snap.operator_source,
+        "operator_stamp_s": _num(snap.operator_stamp_s),
         "robots": robots,
     }
 
@@ -198,6 +205,7 @@ def snapshot_from_dict(d: Mapping[str, object]) -> LoopSnapshot:
             gripper=_nan(r.get("gripper")),
             map_blend=float(r.get("map_blend", 1.0)),
             tracking=bool(r.get("tracking")),
+            gripper_command=_nan(r.get("gripper_command")),
         )
     return LoopSnapshot(
         engaged=bool(d["engaged"]),
@@ -220,4 +228,8 @@ def snapshot_from_dict(d: Mapping[str, object]) -> LoopSnapshot:
         target_seq=int(d.get("target_seq", -1)),  # type: ignore[call-overload]
         target_stamp_s=_nan(d.get("target_stamp_s")),
         target_received_s=_nan(d.get("target_received_s")),
+        operator_position=_arr(d.get("operator_position")),
+        operator_wxyz=_arr(d.get("operator_wxyz")),
+        operator_source=d.get("operator_source"),  # type: ignore[arg-type]
+        operator_stamp_s=_nan(d.get("operator_stamp_s")),
     )

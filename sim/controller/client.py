@@ -86,16 +86,17 @@ class ControllerClient:
         self.keys = Keys(cfg.cell_key)
         self.id = uuid.uuid4().hex[:12]
         primary = cell.primary
+        height = primary.shoulder_m or SHOULDER_HEIGHT_M
         shoulder = (
             np.linalg.inv(primary.T_world_workspace)
             @ primary.T_world_base
-            @ np.array([0.0, 0.0, SHOULDER_HEIGHT_M, 1.0])
+            @ np.array([0.0, 0.0, height, 1.0])
         )[:3]
+        # The primary's own box and reach when the cell file gives them (as ControlCore).
+        box = primary.box_or(cfg.workspace_lo_m, cfg.workspace_hi_m)
+        reach = cfg.reach_m if primary.reach_m is None else min(cfg.reach_m, primary.reach_m)
         self._workspace = Workspace(
-            lo=np.array(cfg.workspace_lo_m),
-            hi=np.array(cfg.workspace_hi_m),
-            shoulder=shoulder,
-            reach_m=cfg.reach_m,
+            lo=np.array(box.lo_m), hi=np.array(box.hi_m), shoulder=shoulder, reach_m=reach
         )
         self._lock = threading.Lock()
         self._remotes: dict[str, _Remote] = {}
@@ -107,6 +108,8 @@ class ControllerClient:
         self._heartbeat: threading.Thread | None = None
         self._target_pub: Any = None
         self._on_up: list[Callable[[str], None]] = []
+        self._listeners: list[Callable[[LoopSnapshot], None]] = []
+        self._fast_sub: Any = None  # the loop-rate state, declared while someone listens
         self.running = False
 
     # ------------------------------------------------------------------ lifecycle
@@ -140,7 +143,9 @@ class ControllerClient:
         if self._heartbeat is not None:
             self._heartbeat.join(1.0)
             self._heartbeat = None
-        close_session(self._session, self._declared)
+        with self._lock:
+            fast, self._fast_sub = self._fast_sub, None
+        close_session(self._session, self._declared + ([fast] if fast is not None else []))
         self._session = None
         self.running = False
 
@@ -232,7 +237,39 @@ class ControllerClient:
         """Nothing to yield to: the loop runs in another process."""
 
     def add_listener(self, callback: Any) -> None:
-        raise SimError("add_listener: subscribe to the controller's state key instead")
+        """Call `callback(snapshot)` with every state a controller publishes at its loop rate
+        (each controller's own arms; a recorder is such a listener). Runs on Zenoh's thread:
+        keep it short."""
+        with self._lock:
+            self._listeners.append(callback)
+            if self._fast_sub is None and self._session is not None:
+                self._fast_sub = self._session.declare_subscriber(
+                    self.keys.state(), self._on_fast_state
+                )
+
+    def remove_listener(self, callback: Any) -> None:
+        with self._lock:
+            if callback in self._listeners:
+                self._listeners.remove(callback)
+            sub, idle = self._fast_sub, not self._listeners
+            if idle:
+                self._fast_sub = None
+        if idle and sub is not None:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+
+    def _on_fast_state(self, sample: Any) -> None:
+        try:
+            snap = snapshot_from_dict(json.loads(bytes(sample.payload.to_bytes())))
+        except (ValueError, KeyError, TypeError):
+            return
+        with self._lock:
+            listeners = list(self._listeners)
+        for callback in listeners:
+            try:
+                callback(snap)
+            except Exception:
+                self.remove_listener(callback)
 
     # ------------------------------------------------------------------ commands
     def command(

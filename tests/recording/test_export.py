@@ -108,7 +108,9 @@ def test_replay_reproduces_the_recorded_path_within_5_mm(episode_file, robot):
     ep = load_episode(episode_file)
     cell = cell_from_dict(json.loads(ep.attachments["cell.json"]))
     res = replay(ep, robot, cell)
-    assert res.ticks == ep.frames
+    # Every tick with the arm's joint state (a tick the backend could not read has none).
+    with_state = int(np.isfinite(ep.arms[robot].q).all(axis=1).sum())
+    assert res.ticks == with_state >= 0.99 * ep.frames, (res.ticks, with_state, ep.frames)
     assert np.ptp(res.recorded_m, axis=0).max() > 0.05  # it moved
     assert res.max_error_m < 0.005, res.max_error_m
     print(f"{robot}: replay error max {res.max_error_m * 1e3:.2f} mm, mean "

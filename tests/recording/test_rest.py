@@ -55,6 +55,9 @@ async def test_an_episode_has_every_channel_at_the_loop_rate(tmp_path):
         assert (await c.get(f"{R}/{rec['id']}/mcap")).status_code == 409
         await c.post(f"{T}/disengage")
         done = (await c.post(f"{R}/{rec['id']}/stop")).json()
+        # The server's own snapshot is the controller's decimated state (50 Hz): let it catch
+        # up with the ticks the recorder saw before it bounds them.
+        await asyncio.sleep(0.1)
         seq1 = c.app.state.services.runtime.loop.snapshot().seq
         assert done["status"] == "stopped" and done["dropped"] == 0, done
         r = await c.get(f"{R}/{rec['id']}/mcap")

@@ -130,7 +130,7 @@ def test_backend_and_robot_sim_processes_kill_and_restart(procs):
         sim.kill()
         wait_until(lambda: backend.fault("right_arm") and backend.fault("left_arm"), 30.0)
         # Judged on the backend's own clock: stale once older than the timeout, not before.
-        assert stale_ms(backend.fault("right_arm")) > STATE_TIMEOUT_S * 1e3
+        assert stale_ms(backend.fault("right_arm")) >= STATE_TIMEOUT_S * 1e3  # rounded to ms
         sent = backend.health().robots[1].commands_sent
         backend.send_joint_velocities("right_arm", np.zeros(6))
         assert backend.health().robots[1].commands_sent == sent  # nothing goes out
@@ -204,7 +204,7 @@ def test_control_loop_follows_over_zenoh_and_stops_when_robot_sim_dies(procs, ce
             assert time.monotonic() - t0 < 30.0, "no fault after killing robot-sim"
         snap = loop.snapshot()
         assert "joint states stale" in snap.fault and "_arm" in snap.fault
-        assert stale_ms(snap.fault) > STATE_TIMEOUT_S * 1e3
+        assert stale_ms(snap.fault) >= STATE_TIMEOUT_S * 1e3  # rounded to ms
         assert not snap.engaged
         # The loop faults on the first arm whose states go stale; the other arm's last state
         # may be a tick younger, and it gets the loop's zero commands until it goes stale too.
@@ -350,7 +350,7 @@ def _end_to_end(procs: list[Proc], tmp_path: Path, mode: str) -> None:
         sim.kill()
         s = _until(lambda: (st := t.state())["fault"] and st, 30, "fault after killing robot-sim")
         assert "joint states stale" in s["fault"] and "_arm" in s["fault"]
-        assert stale_ms(s["fault"]) > STATE_TIMEOUT_S * 1e3  # on the backend's own clock
+        assert stale_ms(s["fault"]) >= STATE_TIMEOUT_S * 1e3  # own clock, rounded to ms
         assert s["engaged"] is False
 
         sim2 = robot_sim(*sim_args)
