@@ -630,7 +630,7 @@ def _time_parts(loop: Any, backend: Any, timers: dict[str, list[float]]) -> None
     part is appended to `timers[part]` [s]. Parts: the IK (sim/ik.py), the twin
     (sim/mujoco_backend.py), the maps (mapping/, through the loop's `_apply_map`), the
     snapshot, the whole tick; the rest is the loop's own Python (targets, safety, limits)."""
-    import sim.loop as loop_module
+    import sim.core as core_module
 
     current: dict[str, float] = {}
 
@@ -658,20 +658,21 @@ def _time_parts(loop: Any, backend: Any, timers: dict[str, list[float]]) -> None
             for label, value in current.items():
                 timers[label].append(value)
 
-    ik = loop._ik
+    core = loop.core
+    ik = core._ik
     ik.set_joint_positions = wrap("ik_fk", ik.set_joint_positions)
     ik.solve = wrap("ik_solve", ik.solve)
     backend.step = wrap("twin_step", backend.step)
     backend.read_state = wrap("twin_read_state", backend.read_state)
     backend.send_joint_velocities = wrap("twin_send", backend.send_joint_velocities)
-    loop._publish = wrap("publish", loop._publish)
+    core._output = wrap("publish", core._output)
     inner_tick = loop._tick
     current["tick"] = 0.0
     timers["tick"] = []
     loop._tick = tick
-    original = loop_module._apply_map
-    loop_module._apply_map = wrap("maps", original)
-    loop._restore_apply_map = lambda: setattr(loop_module, "_apply_map", original)
+    original = core_module.apply_map
+    core_module.apply_map = wrap("maps", original)
+    loop._restore_apply_map = lambda: setattr(core_module, "apply_map", original)
 
 
 def _run_followers(args: argparse.Namespace, method: str, sequence: tuple[str, ...]) -> int:

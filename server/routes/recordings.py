@@ -15,7 +15,7 @@ from server.services import Services
 
 router = APIRouter(prefix="/recordings", tags=["recordings"], dependencies=AUTH)
 Svc = Annotated[Services, Depends(services)]
-Id = Annotated[int, Path(ge=1, description="Recording id.")]
+Id = Annotated[int, Path(ge=1, le=2**63 - 1, description="Recording id.")]
 
 
 class StartIn(BaseModel):

@@ -17,6 +17,7 @@ silence lasts. The client sends the server heartbeat.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import threading
@@ -109,6 +110,7 @@ class ControllerClient:
         self._target_pub: Any = None
         self._on_up: list[Callable[[str], None]] = []
         self._listeners: list[Callable[[LoopSnapshot], None]] = []
+        self._sources: dict[int, str] = {}  # seq -> source of the latest targets sent
         self._fast_sub: Any = None  # the loop-rate state, declared while someone listens
         self.running = False
 
@@ -180,8 +182,8 @@ class ControllerClient:
         source: str | None = None,
     ) -> int:
         """Check and publish a primary target; returns its seq. Raises TargetError naming
-        the problem (not sent). `source` is accepted as `ControlLoop` does, but the 72-byte
-        target payload does not carry it yet (snapshots of a controller show no source)."""
+        the problem (not sent). `source` stays here (the 72-byte payload does not carry it):
+        the listeners' snapshots get it back by the seq the controller acted on."""
         p, q = check_pose(position, wxyz)
         why = self._workspace.violation(p, q)
         if why is not None:
@@ -189,6 +191,10 @@ class ControllerClient:
         with self._lock:
             self._seq = self._seq + 1 if seq is None else int(seq)
             n = self._seq
+            if source is not None:
+                self._sources[n] = source
+                while len(self._sources) > 256:
+                    del self._sources[next(iter(self._sources))]
         stamp = time.time() if stamp_s is None or not math.isfinite(stamp_s) else stamp_s
         self._target_pub.put(encode_target(n, stamp, p, q))
         return n
@@ -265,6 +271,9 @@ class ControllerClient:
             return
         with self._lock:
             listeners = list(self._listeners)
+            source = self._sources.get(snap.target_seq)
+        if snap.operator_source is None and source is not None:
+            snap = dataclasses.replace(snap, operator_source=source)
         for callback in listeners:
             try:
                 callback(snap)

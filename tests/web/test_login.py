@@ -90,7 +90,11 @@ def test_without_login_only_the_login_page_and_no_socket(browser, stack):
         page.wait_for_timeout(5_000)
         assert page.get_by_role("button", name="E-STOP").count() == 0
         assert page.get_by_role("button", name="Take control").count() == 0
-        assert set(stack.ui.server.get_clients()) <= before
+        # Viser's page reconnects after each close, so a fresh connection may be in flight at
+        # any instant: none may survive 1.5 s.
+        extra = set(stack.ui.server.get_clients()) - before
+        page.wait_for_timeout(1_500)
+        assert not extra & set(stack.ui.server.get_clients()), extra
     finally:
         context.close()
 
