@@ -92,6 +92,10 @@ def running_stack(data_dir: Path, **settings: Any) -> Iterator[Stack]:
         loop=True,
         ui=True,
         log_level="warning",
+        # The browser, the UI and this test share the server's process: a 0.2 s heartbeat
+        # gap there is load, not what these tests judge (tests/server/test_controller_process
+        # judges the heartbeat itself).
+        controller={"server_timeout_s": 2.0},
     )
     options.update(settings)
     app = create_app(load_settings(**options))
