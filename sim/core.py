@@ -1,4 +1,5 @@
-"""`ControlCore`: one tick of the controller as a pure step, no thread, clock or I/O.
+"""`ControlCore`: one tick of the controller as a pure step, no thread, clock or I/O (a clock
+only times its own parts, `StepOutput.parts_s`: nothing it decides depends on it).
 
     output = core.step(inputs, joint_states, dt)   # -> commands, gripper, snapshot
 
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import enum
 import math
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -137,11 +139,18 @@ class StepInputs:
 @dataclass(frozen=True)
 class StepOutput:
     """commands: robot -> (6,) joint velocities [rad/s] to send now; gripper: robot ->
-    closure to send; snapshot: the state after this step."""
+    closure to send; snapshot: the state after this step; parts_s: the compute time of this
+    step's parts [s] (`STEP_PARTS`; a part that did not run is 0)."""
 
     commands: Mapping[str, np.ndarray]
     gripper: Mapping[str, float]
     snapshot: LoopSnapshot
+    parts_s: Mapping[str, float] = field(default_factory=dict)
+
+
+STEP_PARTS = ("ik_fk", "maps", "ik_solve", "output")
+"""The timed parts of a step: forward kinematics of every arm, the followers' maps (with map
+blends), the QP, and building the snapshot; the rest of a step is the core's own Python."""
 
 
 @dataclass
@@ -264,6 +273,7 @@ class ControlCore:
         # Tick state.
         self._t = 0.0
         self._seq = 0
+        self._parts: dict[str, float] = dict.fromkeys(STEP_PARTS, 0.0)
         self._v_ff = np.zeros(3)
         self._w_ff = np.zeros(3)
         self._stopping_t0: float | None = None
@@ -355,6 +365,7 @@ class ControlCore:
         `inputs.fault` says why not."""
         cfg = self.config
         self._dt = float(dt)
+        self._parts = dict.fromkeys(STEP_PARTS, 0.0)
         self._apply(inputs)
         engage_request = self._engage_request
         self._engage_request = False
@@ -366,11 +377,14 @@ class ControlCore:
             code, detail = inputs.fault or (Fault.BACKEND, "no joint state")
             self._on_fault(code, detail)
             return self._output(inputs, joint_states, {}, {}, 1.0, None, self._zeros(), grip)
+        t0 = time.perf_counter()
         try:
             self._ik.set_joint_positions({r: joint_states[r].positions for r in self._arms})
         except (SimError, ValueError, KeyError) as exc:
             self._on_fault(Fault.BACKEND, str(exc))
             return self._output(inputs, joint_states, {}, {}, 1.0, None, self._zeros(), grip)
+        finally:
+            self._parts["ik_fk"] = time.perf_counter() - t0
         if self._fault is not None and self._fault[0] is Fault.BACKEND:
             # The arms answer again: say so, but stay disengaged until engage().
             self._fault = (Fault.ESTOP, "") if self._estop else None
@@ -448,7 +462,9 @@ class ControlCore:
                     if robot in ff:
                         R = arm.T_world_ws[:3, :3]
                         world_ff[robot] = (R @ ff[robot][0], R @ ff[robot][1])
+                t0 = time.perf_counter()
                 result = self._ik.solve(world_t, world_ff if world_ff else None)
+                self._parts["ik_solve"] = time.perf_counter() - t0
             except Exception as exc:
                 self._on_fault(Fault.CONTROL, f"{type(exc).__name__}: {exc}")
                 return self._output(
@@ -582,6 +598,7 @@ class ControlCore:
         """Each arm's target and feed-forward velocity, in its workspace frame."""
         t = self._t
         v, w = self._v_ff, self._w_ff
+        parts = self._parts
         targets: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         ff: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         for robot, arm in self._arms.items():
@@ -589,6 +606,7 @@ class ControlCore:
             if arm.role == "primary":
                 tp, tq, tv = p, q, v
             else:
+                t0 = time.perf_counter()
                 tp, tq, J = apply_map(arm.map, p, q)
                 tv = J @ v
                 blend = arm.map_blend
@@ -601,6 +619,7 @@ class ControlCore:
                         tv = (1 - wgt) * (oJ @ v) + wgt * tv + rate * (tp - op)
                         tp = (1 - wgt) * op + wgt * tp
                         tq = slerp_wxyz(oq, tq, wgt)
+                parts["maps"] += time.perf_counter() - t0
                 why = arm.workspace.violation(tp, tq)
                 if why is not None:
                     tp = arm.workspace.clamp(tp, tq)
@@ -634,6 +653,7 @@ class ControlCore:
         grip: Mapping[str, float],
         tracking: bool = False,
     ) -> StepOutput:
+        t0 = time.perf_counter()
         robots: dict[str, RobotSnapshot] = {}
         have_fk = bool(actual)
         for robot, arm in self._arms.items():
@@ -700,7 +720,9 @@ class ControlCore:
         )
         self._seq += 1
         self._t += self._dt
-        return StepOutput(commands=commands, gripper=grip, snapshot=snap)
+        parts = self._parts
+        parts["output"] = time.perf_counter() - t0
+        return StepOutput(commands=commands, gripper=grip, snapshot=snap, parts_s=parts)
 
 
 def _make_arm(arm: Any, cfg: LoopConfig) -> _Arm:

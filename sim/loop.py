@@ -10,9 +10,14 @@ Each tick: read every arm's joint state from the backend; `core.step(inputs, sta
 send the joint velocities and gripper commands; `backend.step(dt)` (integrates a twin); publish
 the snapshot and call the listeners.
 
+Schedule: a tick every period, and one at once when a target or command comes in (after at
+least `config.wake_min_spacing` of a period since the last tick; the schedule runs on from
+there), so an input waits for the tick's own work, not for the next slot.
+
 Time: the loop's own clock (`loop_time_s`) advances by `dt` per tick in `run_ticks`, and by the
-time that really passed (at least `dt`, at most 50 ms) on the thread, so the watchdog, blends,
-velocity estimates and the twin's physics stay in step with the world even when a tick is late.
+time that really passed on the thread (at least `dt` on schedule, the time since the last tick
+for a woken one, at most 50 ms), so the watchdog, blends, velocity estimates and the twin's
+physics stay in step with the world even when a tick is late.
 """
 
 from __future__ import annotations
@@ -121,6 +126,7 @@ class ControlLoop:
         #: whether the loop's thread got SCHED_FIFO (None: not asked or not started)
         self.sched_fifo: bool | None = None
         self._stop_event = threading.Event()
+        self._wake = threading.Event()  # an input came in: tick now (see _run)
         self._stepping = threading.Lock()  # one ticker at a time (thread or run_ticks)
         self._listeners: list[Any] = []
         self._old_switch_interval: float | None = None
@@ -143,6 +149,12 @@ class ControlLoop:
         #: input batches handed to the core so far, and the one behind the latest snapshot
         self.inputs_taken = 0
         self.published_take = 0
+        #: the last tick's compute time per part [s]: the runner's (read, send, backend_step:
+        #: the backend's I/O and a twin's physics; step: all of `core.step`; tick: from the
+        #: read to the end of backend_step, listeners not included) and the core's
+        #: `StepOutput.parts_s` (see `sim.core.STEP_PARTS`). Listeners read it on the loop's
+        #: thread (a profiler); it is replaced, never mutated.
+        self.last_parts_s: dict[str, float] = {}
         self._snapshot = self.core.initial_snapshot(time.monotonic())
 
     @property
@@ -159,24 +171,29 @@ class ControlLoop:
         seq: int | None = None,
         stamp_s: float = math.nan,
         source: str | None = None,
+        cooperative: bool = True,
     ) -> None:
         """The operator's target for the primary, in its workspace frame: position (3,) [m],
         wxyz (4,); seq: the sender's sequence number (default: counted here); stamp_s: the
         sender's `time.time()` when it made the target; source: who sent it (shown in
-        snapshots, e.g. "api", "ui"). Raises TargetError for non-finite,
-        non-unit, out-of-box or out-of-reach poses (the previous target stays)."""
+        snapshots, e.g. "api", "ui"); cooperative: wait for a gap between ticks first (see
+        `yield_to_ticks`; False for a caller that runs only this, e.g. a Zenoh callback).
+        Raises TargetError for non-finite, non-unit, out-of-box or out-of-reach poses (the
+        previous target stays)."""
         # The velocity estimate needs the true spacing of the targets: the wall clock while the
         # thread runs (ticks may be late), the loop's clock when stepped with run_ticks.
         received = time.perf_counter() if self.running else self.core.loop_time_s
         # In a gap between ticks (see yield_to_ticks): targets stream in from other threads
         # (REST, the UI, a device) and must not hold the GIL when a tick is due.
-        self.yield_to_ticks(clear_s=0.3e-3)
+        if cooperative:
+            self.yield_to_ticks(clear_s=0.3e-3)
         p, q = self.core.check_target(position, wxyz)
         with self._lock:
             self._target_seq = self._target_seq + 1 if seq is None else int(seq)
             self._target = TargetInput(
                 p, q, self._target_seq, float(stamp_s), received, source, time.time()
             )
+        self._wake.set()
 
     def engage(self) -> None:
         """Engage the clutch: every arm starts from where it is and blends to its target."""
@@ -184,23 +201,27 @@ class ControlLoop:
             if self._estop_pending():
                 raise SimError("engage: the e-stop is latched; reset() first")
             self._commands.append(Command.ENGAGE)
+        self._wake.set()
 
     def disengage(self) -> None:
         """Release the clutch: every arm decelerates to a stop; targets may move freely."""
         with self._lock:
             self._commands.append(Command.DISENGAGE)
+        self._wake.set()
 
     def estop(self) -> None:
         """Zero velocity at once on every arm; latched until `reset()`."""
         with self._lock:
             self._commands.append(Command.ESTOP)
         self._send_zeros()
+        self._wake.set()
 
     def reset(self) -> None:
         """Clear the e-stop and faults; the loop stays disengaged."""
         with self._lock:
             self._commands.append(Command.RESET)
             self._fault = None
+        self._wake.set()
 
     def set_feedforward(self, enabled: bool) -> None:
         """Switch the velocity feed-forward on or off (takes effect next tick)."""
@@ -313,6 +334,7 @@ class ControlLoop:
         if self._thread is not None and self._thread.is_alive():
             return
         self._stop_event.clear()
+        self._wake.clear()
         if self.config.switch_interval_s is not None:
             self._old_switch_interval = sys.getswitchinterval()
             sys.setswitchinterval(min(self._old_switch_interval, self.config.switch_interval_s))
@@ -322,6 +344,7 @@ class ControlLoop:
     def stop(self, timeout_s: float = 2.0) -> None:
         """Stop the thread; every arm is sent zero velocity (idempotent)."""
         self._stop_event.set()
+        self._wake.set()
         thread = self._thread
         if thread is not None:
             thread.join(timeout_s)
@@ -413,8 +436,10 @@ class ControlLoop:
         self._raise_priority()
         self._tighten_timer_slack()
         period = self.dt_s
+        spacing = self.config.wake_min_spacing
         next_t = time.perf_counter()
         prev_start: float | None = None
+        woken = False
         while not self._stop_event.is_set():
             next_t += period
             with self._tick_cond:
@@ -424,7 +449,7 @@ class ControlLoop:
             # time that really passed (bounded: kp * dt stays far below 1).
             elapsed = period if prev_start is None else start - prev_start
             prev_start = start
-            dt_s = min(max(elapsed, period), max(4 * period, MAX_CATCH_UP_S))
+            dt_s = min(elapsed if woken else max(elapsed, period), max(4 * period, MAX_CATCH_UP_S))
             try:
                 self._tick_timed(deadline_s=next_t, dt_s=dt_s)
             finally:
@@ -438,9 +463,25 @@ class ControlLoop:
                     self._next_tick_s = next_t
                     self._ticks_done += 1
                     self._tick_cond.notify_all()
+            woken = False
             delay = next_t - now
-            if delay > 0:
+            if delay <= 0:
+                continue
+            if spacing is None:
                 time.sleep(delay)
+                continue
+            if not self._wake.wait(delay):
+                continue
+            # An input came in (or had come during the tick): tick for it now, not at the
+            # slot, once the spacing since this tick's start has passed.
+            self._wake.clear()
+            hold = min(start + spacing * period, next_t) - time.perf_counter()
+            if hold > 0:
+                time.sleep(hold)
+            now = time.perf_counter()
+            if now < next_t:
+                woken = True
+                next_t = now  # this tick's slot: its deadline is one period from now
 
     def _tick_timed(self, deadline_s: float | None, dt_s: float | None = None) -> None:
         with self._stepping:
@@ -464,6 +505,7 @@ class ControlLoop:
             listeners = list(self._listeners)
             self.inputs_taken += 1
             take = self.inputs_taken
+        t_read = time.perf_counter()
         states = {}
         try:
             for robot in self._names:
@@ -489,19 +531,32 @@ class ControlLoop:
             fault=fault,
             timing=timing,
         )
+        t_step = time.perf_counter()
         out = self.core.step(inputs, states, dt)
+        t_send = time.perf_counter()
         with self._lock:
             # An e-stop that came in while this tick computed wins over its commands.
             estop_now = Command.ESTOP in self._commands
+        t_backend = t_send
         try:
             for robot, cmd in out.commands.items():
                 self.backend.send_joint_velocities(robot, np.zeros(6) if estop_now else cmd)
             for robot, c in out.gripper.items():
                 self.backend.send_gripper(robot, c)
+            t_backend = time.perf_counter()
             self.backend.step(dt)
         except (BackendError, SimError) as exc:
             self.core.fault_now(Fault.BACKEND, str(exc))
             self._send_zeros()
+        end = time.perf_counter()
+        self.last_parts_s = {
+            "read": t_step - t_read,
+            **out.parts_s,
+            "step": t_send - t_step,
+            "send": t_backend - t_send,
+            "backend_step": end - t_backend,
+            "tick": end - t_read,
+        }
         self._snapshot = out.snapshot
         self.published_take = take
         for callback in listeners:

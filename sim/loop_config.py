@@ -59,6 +59,13 @@ class LoopConfig:
     do not starve it (needs root or CAP_SYS_NICE; otherwise the thread keeps the process's
     and the snapshot says `priority_raised: False`); None leaves it alone."""
 
+    wake_min_spacing: float | None = 0.5
+    """A new target or command wakes the loop's thread for a tick at once (instead of at the
+    next slot of the fixed schedule, up to one period later), once this fraction of a period
+    has passed since the last tick started; the schedule then runs on from that tick. Bounds
+    the tick rate at 1 / (wake_min_spacing * period) whatever the input rate. None: the fixed
+    schedule only."""
+
     sched_fifo_priority: int | None = None
     """SCHED_FIFO priority (1..99) asked for the loop's own OS thread (needs root or
     CAP_SYS_NICE; otherwise it keeps its class and `ControlLoop.sched_fifo` is False); None
@@ -111,6 +118,14 @@ class LoopConfig:
         ):
             raise SimError(
                 f"loop config: sched_fifo_priority must be an integer in [1, 99], got {fifo!r}"
+            )
+        wake = self.wake_min_spacing
+        if wake is not None and (
+            isinstance(wake, bool) or not isinstance(wake, int | float) or not 0.1 <= wake <= 1
+        ):
+            raise SimError(
+                f"loop config: wake_min_spacing must be in [0.1, 1] (of a period) or None, "
+                f"got {wake!r}"
             )
         if int(self.stats_window) < 10:
             raise SimError("loop config: stats_window must be >= 10 ticks")

@@ -257,7 +257,7 @@ def _trial(
     models: tuple[Any, Any],
     cell: Any,
     sequence: tuple[str, ...] = SEQUENCE,
-    timers: dict[str, float] | None = None,
+    timers: dict[str, list[float]] | None = None,
 ) -> dict[str, Any]:
     """One run of the sequence on `cell`; maps: follower -> its map (followers without one
     hold still and are not scored)."""
@@ -280,8 +280,6 @@ def _trial(
     loop = ControlLoop(cell, backend, config, ik_model=ik_model)
     for name in followers:
         loop.set_follower_map(name, maps[name], map_id=method, force=True)
-    if timers is not None:
-        _time_parts(loop, backend, timers)
     # Real time can run a few more ticks than planned (skipped slots): leave room.
     rec = _Record(n_ticks + round(2 * rate_hz) + 1000, followers)
     moving_flag = [False]
@@ -289,6 +287,9 @@ def _trial(
     clock: list[float | None] = [None]  # wall-clock start of a real-time run
 
     def listen(s: Any) -> None:
+        if timers is not None:  # the loop's own part timings of the tick just run
+            for part, value in loop.last_parts_s.items():
+                timers.setdefault(part, []).append(value)
         t0 = clock[0]
         t_s = s.loop_time_s if t0 is None else time.perf_counter() - t0
         rec.add(s, primary.name, moving_flag[0], t_s)
@@ -329,8 +330,6 @@ def _trial(
     finally:
         loop.stop()
         backend.close()
-        if timers is not None:
-            loop._restore_apply_map()
 
     t = rec.t
     moving = rec.moving
@@ -625,56 +624,6 @@ def _parse_counts(text: str) -> list[int]:
     return counts
 
 
-def _time_parts(loop: Any, backend: Any, timers: dict[str, list[float]]) -> None:
-    """Wrap the parts of a tick with clocks (about 1 us each): per tick, the time spent in each
-    part is appended to `timers[part]` [s]. Parts: the IK (sim/ik.py), the twin
-    (sim/mujoco_backend.py), the maps (mapping/, through the loop's `_apply_map`), the
-    snapshot, the whole tick; the rest is the loop's own Python (targets, safety, limits)."""
-    import sim.core as core_module
-
-    current: dict[str, float] = {}
-
-    def wrap(label: str, fn: Any) -> Any:
-        current[label] = 0.0
-        timers[label] = []
-
-        def timed(*a: Any, **k: Any) -> Any:
-            t0 = time.perf_counter()
-            try:
-                return fn(*a, **k)
-            finally:
-                current[label] += time.perf_counter() - t0
-
-        return timed
-
-    def tick(*a: Any, **k: Any) -> Any:
-        for label in current:
-            current[label] = 0.0
-        t0 = time.perf_counter()
-        try:
-            return inner_tick(*a, **k)
-        finally:
-            current["tick"] = time.perf_counter() - t0
-            for label, value in current.items():
-                timers[label].append(value)
-
-    core = loop.core
-    ik = core._ik
-    ik.set_joint_positions = wrap("ik_fk", ik.set_joint_positions)
-    ik.solve = wrap("ik_solve", ik.solve)
-    backend.step = wrap("twin_step", backend.step)
-    backend.read_state = wrap("twin_read_state", backend.read_state)
-    backend.send_joint_velocities = wrap("twin_send", backend.send_joint_velocities)
-    core._output = wrap("publish", core._output)
-    inner_tick = loop._tick
-    current["tick"] = 0.0
-    timers["tick"] = []
-    loop._tick = tick
-    original = core_module.apply_map
-    core_module.apply_map = wrap("maps", original)
-    loop._restore_apply_map = lambda: setattr(core_module, "apply_map", original)
-
-
 def _run_followers(args: argparse.Namespace, method: str, sequence: tuple[str, ...]) -> int:
     """`--followers N,...`: one real-time run per cell size, its machine floor right after."""
     from mapping.api import fit
@@ -708,11 +657,13 @@ def _run_followers(args: argparse.Namespace, method: str, sequence: tuple[str, .
         res.pop("record")
         breakdown = None
         if timers is not None:
+            from sim.core import STEP_PARTS
+
             # Medians over ticks: a shared machine's stalls would swamp means.
             per_tick = {k: np.array(v) for k, v in timers.items()}
-            rest = per_tick["tick"] - sum(v for k, v in per_tick.items() if k != "tick")
+            core_parts = sum(per_tick[k] for k in STEP_PARTS)
             breakdown = {k: 1e3 * float(np.median(v)) for k, v in per_tick.items()}
-            breakdown["loop_rest"] = 1e3 * float(np.median(rest))
+            breakdown["core_rest"] = 1e3 * float(np.median(per_tick["step"] - core_parts))
         settled = {k: v["settled_error_max_mm"] for k, v in res["followers"].items()}
         floor = None
         if not args.fast and args.floor_s > 0:

@@ -29,10 +29,11 @@ from typing import Any
 
 import numpy as np
 
-from sim.config import CellConfig
+from sim.config import DEFAULT_BOX_HI_M, DEFAULT_BOX_LO_M, CellConfig
 from sim.controller.keys import Keys, close_session, encode_target
 from sim.errors import AdmissionError, SimError, TargetError
 from sim.faults import Fault
+from sim.loop_config import LoopConfig
 from sim.safety import SHOULDER_HEIGHT_M, Workspace, check_pose
 from sim.snapshot import LoopSnapshot, RobotSnapshot, snapshot_from_dict
 from sim.zenoh_session import ZenohConfig, open_session
@@ -59,9 +60,9 @@ class ClientConfig:
     heartbeat_period_s: float = 0.05
     lost_timeout_s: float = 0.15
     command_timeout_s: float = 1.0
-    workspace_lo_m: tuple[float, float, float] = (0.2, -0.2, 0.85)
-    workspace_hi_m: tuple[float, float, float] = (1.0, 0.8, 1.45)
-    reach_m: float = 0.85
+    workspace_lo_m: tuple[float, float, float] = DEFAULT_BOX_LO_M
+    workspace_hi_m: tuple[float, float, float] = DEFAULT_BOX_HI_M
+    reach_m: float = LoopConfig.reach_m
 
 
 class _Remote:

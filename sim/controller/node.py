@@ -188,7 +188,7 @@ class ControllerNode:
         self._boost()
         try:
             seq, stamp, p, q = decode_target(bytes(sample.payload.to_bytes()))
-            self.loop.set_primary_target(p, q, seq=seq, stamp_s=stamp)
+            self.loop.set_primary_target(p, q, seq=seq, stamp_s=stamp, cooperative=False)
         except SimError:
             # The server checks targets before sending; count what still fails here.
             self.targets_rejected += 1

@@ -88,8 +88,12 @@ def test_followers_bench_scores_every_follower_and_times_the_parts(tmp_path, cap
     # Each follower settles on its own keypoint (its own map, its own place and rotation).
     assert size["worst_settled_error_mm"] < 5.0
     parts = size["profile_ms_per_tick"]
-    assert {"ik_solve", "twin_step", "maps", "publish", "loop_rest"} <= set(parts)
-    assert all(v >= 0 for k, v in parts.items() if k != "loop_rest")
+    assert {"read", "ik_fk", "maps", "ik_solve", "output", "step", "send", "backend_step"} | {
+        "tick",
+        "core_rest",
+    } == set(parts)
+    assert all(v > 0 for v in parts.values()), parts
+    assert parts["tick"] >= parts["step"] >= max(parts["ik_solve"], parts["maps"])
 
 
 def test_followers_bench_refuses_bad_counts(capsys):

@@ -178,3 +178,20 @@ def test_check_target_names_the_problem(core):
         core.check_target(HOME, [1.0, 1.0, 0.0, 0.0])
     p, q = core.check_target(HOME, DOWN)
     assert np.allclose(p, HOME) and math.isclose(float(np.linalg.norm(q)), 1.0)
+
+
+def test_each_step_times_its_own_parts(core, cell):
+    """parts_s names every part; no target: no maps and no QP; tracking: every part runs;
+    an e-stopped step still times FK and the snapshot."""
+    from sim.core import STEP_PARTS, MapInput
+
+    arms = Arms(cell)
+    idle = core.step(StepInputs(), arms.states(), DT)
+    assert tuple(idle.parts_s) == STEP_PARTS
+    assert idle.parts_s["ik_solve"] == 0.0 and idle.parts_s["maps"] == 0.0
+    assert idle.parts_s["ik_fk"] > 0 and idle.parts_s["output"] > 0
+    core.step(StepInputs(maps=(MapInput("right_arm", shift(0.01), 7),)), arms.states(), DT)
+    out = run(core, arms, 3, HOME, commands=(Command.ENGAGE,))[-1]
+    assert all(out.parts_s[k] > 0 for k in STEP_PARTS), out.parts_s
+    stopped = core.step(StepInputs(commands=(Command.ESTOP,)), arms.states(), DT)
+    assert stopped.parts_s["ik_solve"] == 0.0 and stopped.parts_s["ik_fk"] > 0

@@ -460,3 +460,42 @@ def test_yield_to_ticks_returns_only_in_the_gaps_between_ticks(make_loop):
     assert bad_yield <= 0.25 * bad_control, (bad_yield, bad_control)
     assert 0.03 <= waited < 5.0
     assert loop.snapshot().rate_hz > 25  # the cooperative waits do not hold the loop back
+
+
+@pytest.mark.parametrize("spacing", [0.1, None])
+def test_an_input_wakes_the_loop_for_a_tick_at_once(make_loop, spacing):
+    """At 2 Hz a target set just after a tick is acted on after the spacing (50 ms), not at
+    the next slot (500 ms later); without waking it waits for the slot. Each tick advances the
+    loop's clock (and the twin) by the time since the tick before, early or not."""
+    import threading
+    import time
+
+    loop, _ = make_loop(rate_hz=2.0, kp=2.0, wake_min_spacing=spacing)
+    ticked = threading.Event()
+    snaps = []
+
+    def on_tick(snap):
+        snaps.append(snap)
+        ticked.set()
+
+    loop.add_listener(on_tick)
+    loop.start()
+    try:
+        waits = []
+        for i in range(3):
+            ticked.clear()
+            assert ticked.wait(5.0)
+            t0 = time.perf_counter()
+            loop.set_primary_target(HOME + np.array([0.001 * i, 0, 0]), DOWN, seq=100 + i)
+            while loop.snapshot().target_seq != 100 + i and time.perf_counter() - t0 < 5.0:
+                time.sleep(0.002)
+            waits.append(time.perf_counter() - t0)
+    finally:
+        loop.stop()
+    if spacing is None:
+        assert min(waits) > 0.3, waits
+    else:
+        assert max(waits) < 0.3, waits
+    # Tick i advances the clock by dt_i = its start - the start of tick i - 1.
+    for a, b, c in zip(snaps, snaps[1:], snaps[2:], strict=False):
+        assert c.loop_time_s - b.loop_time_s == pytest.approx(b.stamp_s - a.stamp_s, abs=0.01)
