@@ -3,7 +3,9 @@
 It subscribes to the cell's primary target and the server heartbeat, answers commands (each
 reply is the state after the command took effect: sent once the first tick that applied it
 has run), publishes its state every tick (only while someone subscribes) and decimated, and
-holds a liveliness token. No web request shares its process, so none can delay a tick.
+holds a liveliness token. No web request shares its process, so none can delay a tick; the
+loop's thread only decides what goes out after a tick, and a publisher thread encodes and
+sends it (`_Outbox`), so a recorder subscribing to every tick costs the tick nothing.
 
 Safety across the process boundary:
 - e-stop: the command's callback sends zero velocity to every arm at once (Zenoh's thread),
@@ -28,6 +30,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import orjson
 
 from sim.controller.keys import Keys, check_key_name, close_session, decode_target
 from sim.errors import SimError
@@ -99,6 +102,72 @@ class _Latency:
         }
 
 
+@dataclass
+class _Job:
+    """What goes out after one tick: its snapshot, the extras of the payload, the commands
+    to answer, and whether the loop-rate and decimated keys get it."""
+
+    snap: LoopSnapshot
+    extras: dict[str, Any]
+    replies: list[Any]
+    full: bool
+    slow: bool
+
+
+class _Outbox:
+    """The publisher thread: encodes each job's state payload and sends it. Jobs that only
+    feed the loop-rate key are dropped (oldest first, counted) when more than `depth` wait;
+    replies and decimated states never are."""
+
+    def __init__(self, send: Any, depth: int = 250) -> None:
+        self._send = send
+        self._depth = depth
+        self._jobs: deque[_Job] = deque()
+        self._cond = threading.Condition(threading.Lock())
+        self._stopped = False
+        self.dropped = 0
+        self._thread = threading.Thread(target=self._run, name="replica-outbox", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def offer(self, job: _Job) -> None:
+        with self._cond:
+            jobs = self._jobs
+            jobs.append(job)
+            if len(jobs) > self._depth:
+                for i, old in enumerate(jobs):
+                    if not (old.replies or old.slow):
+                        del jobs[i]
+                        self.dropped += 1
+                        break
+            self._cond.notify()
+
+    def stop(self) -> list[_Job]:
+        """Stop the thread; returns the jobs it did not send."""
+        with self._cond:
+            self._stopped = True
+            self._cond.notify()
+        if self._thread.is_alive():
+            self._thread.join(2.0)
+        with self._cond:
+            left, self._jobs = list(self._jobs), deque()
+        return left
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._jobs and not self._stopped:
+                    self._cond.wait()
+                if self._stopped:
+                    return
+                job = self._jobs.popleft()
+            try:
+                self._send(job)
+            except Exception:  # the thread must outlive a bad payload or a closed session
+                log.exception("controller: sending a state failed")
+
+
 class ControllerNode:
     """Serves `loop` (a `sim.ControlLoop`, not started) on the keys of `config`."""
 
@@ -124,6 +193,7 @@ class ControllerNode:
         self._slow_pub: Any = None
         self.targets_rejected = 0
         self.estop_sent_s = math.nan  # time.time() when the last e-stop's zeros went out
+        self._outbox = _Outbox(self._send)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> ControllerNode:
@@ -142,6 +212,7 @@ class ControllerNode:
                     k.alive_server(), self._on_server_alive, history=True
                 ),
             ]
+            self._outbox.start()
             self.loop.add_listener(self._on_tick)
             self.loop.start()
             # Last: a server that sees the token may command at once.
@@ -157,11 +228,13 @@ class ControllerNode:
             self.loop.remove_listener(self._on_tick)
         with contextlib.suppress(Exception):
             self.loop.stop()
+        unsent = self._outbox.stop()
         close_session(self._session, self._declared)
         self._session = None
         with self._lock:
             pending, self._pending = self._pending, []
-        for _, query in pending:
+        queries = [q for _, q in pending] + [q for job in unsent for q in job.replies]
+        for query in queries:
             with contextlib.suppress(Exception):
                 query.drop()
 
@@ -321,48 +394,65 @@ class ControllerNode:
         slow = now >= self._next_slow
         if not (replies or full or slow):
             return
-        payload = json.dumps(self.state(snap, refresh=slow or bool(replies)))
-        for query in replies:
+        if slow:
+            self._next_slow = max(self._next_slow + self._slow_period, now)
+        extras = self._extras(refresh=slow or bool(replies))
+        self._outbox.offer(_Job(snap, extras, replies, full, slow))
+
+    def _send(self, job: _Job) -> None:
+        # The publisher thread: encoding is most of the cost (~0.1 ms for four arms).
+        payload = _encode(job.snap, job.extras)
+        for query in job.replies:
             self._reply(query, None, payload)
         with contextlib.suppress(Exception):
-            if full:
+            if job.full:
                 self._state_pub.put(payload)
-            if slow:
-                self._next_slow = max(self._next_slow + self._slow_period, now)
+            if job.slow:
                 self._slow_pub.put(payload)
 
     def state(self, snap: LoopSnapshot | None = None, refresh: bool = True) -> dict[str, Any]:
         """The state payload: the snapshot plus who sent it and the latencies."""
         snap = self.loop.snapshot() if snap is None else snap
-        d = snapshot_to_dict(snap)
+        return orjson.loads(_encode(snap, self._extras(refresh)))
+
+    def _extras(self, refresh: bool) -> dict[str, Any]:
+        """What the payload adds to the snapshot, taken on the loop's thread (cheap)."""
         lat = self._latency.summary(refresh)
-        for r in d["robots"].values():  # type: ignore[union-attr]
-            r["target_seq"] = lat["target_seq"]
-            r["target_age_ms"] = lat["target_age_ms"]
-            r["arrival_to_command_ms"] = lat["arrival_to_command_ms"]
-        d.update(
-            ok=True,
-            controller=self.id,
-            arms=list(self.loop.arm_names),
-            latency=lat,
-            targets_rejected=self.targets_rejected,
-            estop_sent_s=None if math.isnan(self.estop_sent_s) else self.estop_sent_s,
-            sched_fifo=self.loop.sched_fifo,
-            priority_raised=self.loop.priority_raised,
-            wall_s=time.time(),
-        )
-        return d
+        return {
+            "ok": True,
+            "controller": self.id,
+            "arms": list(self.loop.arm_names),
+            "latency": lat,
+            "targets_rejected": self.targets_rejected,
+            "states_dropped": self._outbox.dropped,
+            "estop_sent_s": None if math.isnan(self.estop_sent_s) else self.estop_sent_s,
+            "sched_fifo": self.loop.sched_fifo,
+            "priority_raised": self.loop.priority_raised,
+            "wall_s": time.time(),
+        }
 
     def _trip(self, detail: str) -> None:
         self._silent_tripped = True
         self.loop.report_fault(Fault.SERVER_SILENT, detail)
 
-    def _reply(self, query: Any, msg: dict[str, Any] | None, payload: str | None = None) -> None:
+    def _reply(self, query: Any, msg: dict[str, Any] | None, payload: bytes | None = None) -> None:
         # The reply names this controller's own key (the query's may be a wildcard).
         with contextlib.suppress(Exception):
-            query.reply(self._command_key, payload if payload is not None else json.dumps(msg))
+            query.reply(self._command_key, payload if payload is not None else orjson.dumps(msg))
         with contextlib.suppress(Exception):
             query.drop()
+
+
+def _encode(snap: LoopSnapshot, extras: dict[str, Any]) -> bytes:
+    d = snapshot_to_dict(snap)
+    lat = extras["latency"]
+    for r in d["robots"].values():  # type: ignore[union-attr]
+        r["target_seq"] = lat["target_seq"]
+        r["target_age_ms"] = lat["target_age_ms"]
+        r["arrival_to_command_ms"] = lat["arrival_to_command_ms"]
+    d.update(extras)
+    # orjson: ~10x json's speed on these float-heavy payloads; NaN goes out as null.
+    return orjson.dumps(d, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
 def _matching(publisher: Any) -> bool:

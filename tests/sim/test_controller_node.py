@@ -1,0 +1,93 @@
+"""`ControllerNode` in this process: a real loop on the twin, real Zenoh sessions on
+loopback, a `ControllerClient` driving it (the process tests drive `replica controller`)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from server.runtime import free_port
+from sim import ControlLoop, LoopConfig, MujocoBackend
+from sim.config import DOWN_WXYZ, HOME_TCP_M
+from sim.controller.client import ClientConfig, ControllerClient
+from sim.controller.node import ControllerNode, NodeConfig, _Job, _Outbox
+from sim.zenoh_session import ZenohConfig
+
+
+def job(seq, replies=(), slow=False):
+    return _Job(seq, {}, list(replies), full=True, slow=slow)
+
+
+def test_the_outbox_drops_only_loop_rate_states_and_counts_them():
+    gate, sent = threading.Event(), []
+
+    def send(j):
+        gate.wait(5.0)
+        sent.append(j.snap)
+
+    box = _Outbox(send, depth=10)
+    box.start()
+    try:
+        box.offer(job(0))  # taken by the thread, which then waits at the gate
+        deadline = time.monotonic() + 5.0
+        while box._jobs and time.monotonic() < deadline:
+            time.sleep(0.001)
+        box.offer(job(1, replies=["query"]))
+        box.offer(job(2, slow=True))
+        for seq in range(3, 23):
+            box.offer(job(seq))
+        assert box.dropped == 12  # 22 waiting, depth 10: the 12 oldest loop-rate-only ones
+        gate.set()
+        deadline = time.monotonic() + 5.0
+        while len(sent) < 11 and time.monotonic() < deadline:
+            time.sleep(0.001)
+    finally:
+        gate.set()
+        left = box.stop()
+    assert left == []
+    # The reply and the decimated state went out, in order, with the 8 newest states.
+    assert sent == [0, 1, 2, *range(15, 23)]
+
+
+@pytest.fixture
+def node_and_client(cell, paper_model, paper_ik_model):
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    backend = MujocoBackend(cell, paper_model)
+    loop = ControlLoop(cell, backend, LoopConfig(), ik_model=paper_ik_model)
+    client = ControllerClient(cell, ClientConfig(zenoh=ZenohConfig(mode="router", listen=(ep,))))
+    client.start()
+    node = ControllerNode(loop, NodeConfig(zenoh=ZenohConfig(mode="client", connect=(ep,))))
+    node.start()
+    try:
+        deadline = time.monotonic() + 10.0
+        while not client.snapshot().robots and time.monotonic() < deadline:
+            time.sleep(0.01)
+        yield node, client
+    finally:
+        node.stop()
+        client.close()
+        backend.close()
+
+
+def test_every_tick_reaches_a_listener_and_every_lost_one_is_counted(node_and_client):
+    node, client = node_and_client
+    got = []
+    client.add_listener(got.append)
+    client.set_primary_target(np.array(HOME_TCP_M), np.array(DOWN_WXYZ))
+    client.engage()
+    deadline = time.monotonic() + 20.0
+    while len(got) < 500 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    client.remove_listener(got.append)
+    state = node.state()
+    assert len(got) >= 500, len(got)
+    seqs = [s.seq for s in got]
+    assert seqs == sorted(seqs)
+    gaps = sum(b - a - 1 for a, b in zip(seqs, seqs[1:], strict=False))
+    # A busy machine may make the publisher drop some; the counter then says how many.
+    assert gaps <= state["states_dropped"], (gaps, state["states_dropped"])
+    assert state["ok"] is True and state["controller"] == "c0"
+    assert got[-1].engaged and got[-1].target_seq >= 1
