@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import orjson
 
 from sim.config import DEFAULT_BOX_HI_M, DEFAULT_BOX_LO_M, CellConfig
 from sim.controller.keys import Keys, close_session, encode_target
@@ -267,7 +268,7 @@ class ControllerClient:
 
     def _on_fast_state(self, sample: Any) -> None:
         try:
-            snap = snapshot_from_dict(json.loads(bytes(sample.payload.to_bytes())))
+            snap = snapshot_from_dict(orjson.loads(sample.payload.to_bytes()))
         except (ValueError, KeyError, TypeError):
             return
         with self._lock:
@@ -300,7 +301,7 @@ class ControllerClient:
             if ok is None:
                 continue
             try:
-                msg = json.loads(bytes(ok.payload.to_bytes()))
+                msg = orjson.loads(ok.payload.to_bytes())
             except ValueError:
                 continue
             cid = self.keys.controller_of(str(ok.key_expr)) or "?"
@@ -391,7 +392,7 @@ class ControllerClient:
         if cid is None:
             return
         with contextlib.suppress(ValueError, KeyError, TypeError):
-            self._store(cid, json.loads(bytes(sample.payload.to_bytes())))
+            self._store(cid, orjson.loads(sample.payload.to_bytes()))
 
     def _store(self, cid: str, msg: Mapping[str, Any]) -> None:
         snap = snapshot_from_dict(msg)
