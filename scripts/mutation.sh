@@ -24,8 +24,10 @@ declare -A globs=(
   [auth]="server.auth.*"
   [store]="server.store.*"
   [teleop]="server.services.teleop.xǁTeleopServiceǁ_admit__*"
+  [sim.core]="sim.core.xǁControlCoreǁstep__* sim.core.xǁControlCoreǁ_apply__* sim.core.xǁControlCoreǁ_on_fault__* sim.core.xǁControlCoreǁ_set_target__* sim.core.xǁControlCoreǁcheck_target__* sim.core.xǁControlCoreǁfault_now__*"
+  [sim.controller]="sim.controller.node.xǁControllerNodeǁ_publish__* sim.controller.node.xǁControllerNodeǁ_apply__* sim.controller.node.xǁControllerNodeǁ_on_server_alive__* sim.controller.node.xǁControllerNodeǁ_on_heartbeat__* sim.controller.node.xǁControllerNodeǁ_trip__* sim.controller.node.xǁ_Outboxǁoffer__*"
 )
-order=(sim.safety auth store teleop sim.zenoh_backend sim.loop)
+order=(sim.safety auth store teleop sim.zenoh_backend sim.loop sim.core sim.controller)
 [ "$#" -gt 0 ] && order=("$@")
 
 for m in "${order[@]}"; do

@@ -3,6 +3,7 @@ loopback, a `ControllerClient` driving it (the process tests drive `replica cont
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 
@@ -59,7 +60,9 @@ def node_and_client(cell, paper_model, paper_ik_model):
     loop = ControlLoop(cell, backend, LoopConfig(), ik_model=paper_ik_model)
     client = ControllerClient(cell, ClientConfig(zenoh=ZenohConfig(mode="router", listen=(ep,))))
     client.start()
-    node = ControllerNode(loop, NodeConfig(zenoh=ZenohConfig(mode="client", connect=(ep,))))
+    # Not judged here: a heartbeat gap of a loaded test process.
+    config = NodeConfig(zenoh=ZenohConfig(mode="client", connect=(ep,)), server_timeout_s=5.0)
+    node = ControllerNode(loop, config)
     node.start()
     try:
         deadline = time.monotonic() + 10.0
@@ -86,8 +89,71 @@ def test_every_tick_reaches_a_listener_and_every_lost_one_is_counted(node_and_cl
     assert len(got) >= 500, len(got)
     seqs = [s.seq for s in got]
     assert seqs == sorted(seqs)
-    gaps = sum(b - a - 1 for a, b in zip(seqs, seqs[1:], strict=False))
+    gaps = sum(b - a - 1 for a, b in itertools.pairwise(seqs))
     # A busy machine may make the publisher drop some; the counter then says how many.
     assert gaps <= state["states_dropped"], (gaps, state["states_dropped"])
     assert state["ok"] is True and state["controller"] == "c0"
     assert got[-1].engaged and got[-1].target_seq >= 1
+
+
+def test_a_silent_server_stops_the_arms_even_while_its_token_stays(
+    cell, paper_model, paper_ik_model
+):
+    """Heartbeats stop while the server's liveliness token stays (a hung server): the node
+    faults SERVER_SILENT, disengaged, after server_timeout_s (1 s here: a loaded test process
+    may starve a 0.2 s one); targets keep coming meanwhile."""
+    import zenoh
+
+    from sim.controller.keys import Keys, encode_target
+    from sim.zenoh_session import open_session
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    backend = MujocoBackend(cell, paper_model)
+    loop = ControlLoop(cell, backend, LoopConfig(), ik_model=paper_ik_model)
+    config = NodeConfig(zenoh=ZenohConfig(mode="router", listen=(ep,)), server_timeout_s=1.0)
+    node = ControllerNode(loop, config)
+    node.start()
+    raw = open_session(ZenohConfig(mode="client", connect=(ep,)))
+    keys = Keys("paper")
+    beating, streaming = threading.Event(), threading.Event()
+    beating.set()
+    streaming.set()
+
+    def server() -> None:
+        pub = raw.declare_publisher(keys.target, congestion_control=zenoh.CongestionControl.DROP)
+        n = 0
+        while streaming.is_set():
+            n += 1
+            pub.put(encode_target(n, time.time(), np.array(HOME_TCP_M), np.array(DOWN_WXYZ)))
+            if beating.is_set():
+                raw.put(keys.heartbeat, b"")
+            time.sleep(0.02)
+
+    token = raw.liveliness().declare_token(keys.alive_server("hung"))
+    thread = threading.Thread(target=server, daemon=True)
+    thread.start()
+    try:
+        time.sleep(0.5)
+        replies = list(raw.get(keys.command("c0"), payload='{"op": "engage"}', timeout=5.0))
+        assert replies and replies[0].ok is not None
+        deadline = time.monotonic() + 5.0
+        while not loop.snapshot().engaged and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert loop.snapshot().engaged, loop.snapshot().fault
+        time.sleep(0.5)  # heartbeats keep it engaged
+        assert loop.snapshot().engaged and loop.snapshot().fault is None, loop.snapshot().fault
+        beating.clear()
+        t0 = time.monotonic()
+        while loop.snapshot().fault is None and time.monotonic() - t0 < 5.0:
+            time.sleep(0.005)
+        snap = loop.snapshot()
+        assert snap.fault_code == "SERVER_SILENT" and "no heartbeat" in snap.fault, snap.fault
+        assert not snap.engaged
+        assert time.monotonic() - t0 >= 1.0
+    finally:
+        streaming.clear()
+        thread.join(2.0)
+        token.undeclare()
+        raw.close()
+        node.stop()
+        backend.close()
