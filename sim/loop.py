@@ -25,7 +25,6 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import math
-import os
 import sys
 import threading
 import time
@@ -48,6 +47,7 @@ from sim.errors import AdmissionError, BackendError, SimError
 from sim.faults import Fault
 from sim.loop_config import LoopConfig
 from sim.snapshot import LoopSnapshot
+from sim.thread_priority import raise_thread_priority
 
 # Longest time one late tick may advance the loop's clock and the twin [s].
 MAX_CATCH_UP_S = 0.05
@@ -404,25 +404,11 @@ class ControlLoop:
                 )
 
     def _raise_priority(self) -> None:
-        tid = threading.get_native_id()
-        fifo = self.config.sched_fifo_priority
+        fifo, nice = raise_thread_priority(self.config.sched_fifo_priority, self.config.thread_nice)
         if fifo is not None:
-            try:
-                # Real-time class for this thread alone (needs root or CAP_SYS_NICE); the
-                # kernel's RT throttling still leaves 5 % of each core to everything else.
-                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(fifo))
-                self.sched_fifo = True
-            except (PermissionError, OSError, AttributeError):
-                self.sched_fifo = False
-        nice = self.config.thread_nice
-        if nice is None:
-            return
-        try:
-            # On Linux a thread is a schedulable task: this touches only the loop's thread.
-            os.setpriority(os.PRIO_PROCESS, tid, nice)
-            self.priority_raised = True
-        except (PermissionError, OSError, AttributeError):
-            self.priority_raised = False
+            self.sched_fifo = fifo
+        if nice is not None:
+            self.priority_raised = nice
 
     @staticmethod
     def _tighten_timer_slack() -> None:

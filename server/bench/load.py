@@ -182,12 +182,46 @@ def _floor(work_s: float, rate_hz: float, duration_s: float, fifo: int | None) -
 
 
 # ---------------------------------------------------------------- the server under test
-class _Serve:
-    def __init__(self, data_dir: Path, link: str, in_process: bool, ui: bool) -> None:
+def cell_arm(name: str, role: str, origin: tuple[float, float, float]) -> dict[str, Any]:
+    """A cell file's `[[arms]]` table: a UR5e with its workspace frame at `origin` (world)."""
+    from sim.config import BASE_IN_WORKSPACE_M
+
+    base = [o + b for o, b in zip(origin, BASE_IN_WORKSPACE_M, strict=True)]
+    return {
+        "name": name,
+        "role": role,
+        "model": "ur5e",
+        "workspace": {"position": list(origin), "wxyz": [1.0, 0.0, 0.0, 0.0]},
+        "base": {"position": base, "wxyz": [1.0, 0.0, 0.0, 0.0]},
+    }
+
+
+def cell_toml(table: dict[str, Any]) -> str:
+    """A cell file (TOML, docs/cell.md) of `name` and `arms` tables of `cell_arm`'s shape:
+    strings and numbers as JSON writes them are TOML too; poses become inline tables."""
+
+    def value(v: Any) -> str:
+        if isinstance(v, dict):
+            return "{ " + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + " }"
+        return json.dumps(v)
+
+    lines = [f"name = {value(table['name'])}"]
+    for arm in table["arms"]:
+        lines += ["", "[[arms]]", *(f"{k} = {value(v)}" for k, v in arm.items())]
+    return "\n".join(lines) + "\n"
+
+
+class Serve:
+    """`replica serve` in a child process (dies with this one), on the twin; `url` is its
+    REST root. `extra`: more flags (e.g. `--cell FILE`)."""
+
+    def __init__(
+        self, data_dir: Path, link: str, in_process: bool, ui: bool, extra: tuple[str, ...] = ()
+    ) -> None:
         from server.runtime import free_port
 
         args = [sys.executable, "-m", "server.cli", "serve", "--port", "0", "--data-dir"]
-        args += [str(data_dir), "--ui-port", str(free_port())]
+        args += [str(data_dir), "--ui-port", str(free_port()), *extra]
         if not ui:
             args.append("--no-ui")
         env = {
@@ -233,7 +267,7 @@ class _Serve:
                 self.proc.kill()
 
 
-class _Watch:
+class Watch:
     """Latest decimated state per controller, as a bare Zenoh subscriber."""
 
     def __init__(self, endpoint: str) -> None:
@@ -254,7 +288,7 @@ class _Watch:
         self.session.close()
 
 
-def _loop_stats(c: Any, watch: _Watch | None) -> dict[str, dict[str, Any]]:
+def _loop_stats(c: Any, watch: Watch | None) -> dict[str, dict[str, Any]]:
     if watch is not None and watch.latest:
         return {k: dict(v) for k, v in watch.latest.items()}
     s = c.get("/api/v1/teleop/state").json()
@@ -266,7 +300,7 @@ def _pct(values: list[float], q: float) -> float | None:
     return float(np.percentile(values, q)) if values else None
 
 
-def _estops(c: Any, watch: _Watch | None, n: int) -> dict[str, Any]:
+def _estops(c: Any, watch: Watch | None, n: int) -> dict[str, Any]:
     rtt, zero = [], []
     for _ in range(n):
         c.post("/api/v1/teleop/reset")
@@ -318,7 +352,7 @@ def _estops(c: Any, watch: _Watch | None, n: int) -> dict[str, Any]:
     }
 
 
-def _phase(name: str, srv: _Serve, watch: _Watch | None, args: Any, map_id: int) -> dict:
+def _phase(name: str, srv: Serve, watch: Watch | None, args: Any, map_id: int) -> dict:
     import httpx
 
     ctx = multiprocessing.get_context("spawn")
@@ -442,23 +476,13 @@ class _Browser:
 def _scale(args: Any) -> dict[str, Any]:
     from server.lifeline import on_parent_death
     from server.runtime import cell_from_file, free_port
-    from sim.config import BASE_IN_WORKSPACE_M
     from sim.controller.client import ClientConfig, ControllerClient
     from sim.zenoh_session import ZenohConfig
 
-    def arm(name: str, role: str, origin: tuple[float, float, float]) -> dict[str, Any]:
-        base = [o + b for o, b in zip(origin, BASE_IN_WORKSPACE_M, strict=True)]
-        return {
-            "name": name,
-            "role": role,
-            "model": "ur5e",
-            "workspace": {"position": list(origin), "wxyz": [1.0, 0.0, 0.0, 0.0]},
-            "base": {"position": base, "wxyz": [1.0, 0.0, 0.0, 0.0]},
-        }
-
-    table = {"name": "scale", "arms": [arm("a00", "primary", (0.0, 0.0, 0.0))]}
+    table = {"name": "scale", "arms": [cell_arm("a00", "primary", (0.0, 0.0, 0.0))]}
     table["arms"] += [
-        arm(f"a{i:02d}", "follower", (1.5 * (i // 4), 0.8 * (i % 4), 0.0)) for i in range(1, 16)
+        cell_arm(f"a{i:02d}", "follower", (1.5 * (i // 4), 0.8 * (i % 4), 0.0))
+        for i in range(1, 16)
     ]
     tmp = Path(tempfile.mkdtemp(prefix="replica-scale-"))
     (tmp / "cell.json").write_text(json.dumps(table))
@@ -547,8 +571,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.scale_only:
         link = f"tcp/127.0.0.1:{free_port()}"
         data = Path(tempfile.mkdtemp(prefix="replica-load-"))
-        srv = _Serve(data, link, args.in_process, ui="ui" in phases)
-        watch = None if args.in_process else _Watch(link)
+        srv = Serve(data, link, args.in_process, ui="ui" in phases)
+        watch = None if args.in_process else Watch(link)
         try:
             with httpx.Client(base_url=srv.url, headers=AUTH, timeout=60) as c:
                 map_id = int(c.get("/api/v1/maps").json()["maps"][0]["id"])  # the demo's

@@ -22,7 +22,6 @@ import contextlib
 import json
 import logging
 import math
-import os
 import threading
 import time
 from collections import deque
@@ -36,6 +35,7 @@ from sim.controller.keys import Keys, check_key_name, close_session, decode_targ
 from sim.errors import SimError
 from sim.faults import Fault
 from sim.snapshot import LoopSnapshot, snapshot_to_dict
+from sim.thread_priority import raise_thread_priority
 from sim.zenoh_session import ZenohConfig, open_session
 
 __all__ = ["ControllerNode", "NodeConfig"]
@@ -115,14 +115,16 @@ class _Job:
 
 
 class _Outbox:
-    """The publisher thread: encodes each job's state payload and sends it. Jobs that only
-    feed the loop-rate key are dropped (oldest first, counted) when more than `depth` wait;
-    replies and decimated states never are."""
+    """The publisher thread: encodes each job's state payload and sends it. Replies and the
+    decimated state go first (a command's answer never waits behind a backlog of loop-rate
+    states); loop-rate states go in order, and when more than `depth` wait the oldest are
+    dropped and counted."""
 
     def __init__(self, send: Any, depth: int = 250) -> None:
         self._send = send
         self._depth = depth
-        self._jobs: deque[_Job] = deque()
+        self._urgent: deque[_Job] = deque()
+        self._bulk: deque[_Job] = deque()
         self._cond = threading.Condition(threading.Lock())
         self._stopped = False
         self.dropped = 0
@@ -133,14 +135,16 @@ class _Outbox:
 
     def offer(self, job: _Job) -> None:
         with self._cond:
-            jobs = self._jobs
-            jobs.append(job)
-            if len(jobs) > self._depth:
-                for i, old in enumerate(jobs):
-                    if not (old.replies or old.slow):
-                        del jobs[i]
-                        self.dropped += 1
-                        break
+            if job.replies or job.slow:
+                if job.full:  # its loop-rate copy keeps its place among the others
+                    self._bulk.append(_Job(job.snap, job.extras, [], True, False))
+                    job = _Job(job.snap, job.extras, job.replies, False, job.slow)
+                self._urgent.append(job)
+            else:
+                self._bulk.append(job)
+            while len(self._bulk) > self._depth:
+                self._bulk.popleft()
+                self.dropped += 1
             self._cond.notify()
 
     def stop(self) -> list[_Job]:
@@ -151,17 +155,18 @@ class _Outbox:
         if self._thread.is_alive():
             self._thread.join(2.0)
         with self._cond:
-            left, self._jobs = list(self._jobs), deque()
+            left = [*self._urgent, *self._bulk]
+            self._urgent, self._bulk = deque(), deque()
         return left
 
     def _run(self) -> None:
         while True:
             with self._cond:
-                while not self._jobs and not self._stopped:
+                while not (self._urgent or self._bulk) and not self._stopped:
                     self._cond.wait()
                 if self._stopped:
                     return
-                job = self._jobs.popleft()
+                job = (self._urgent or self._bulk).popleft()
             try:
                 self._send(job)
             except Exception:  # the thread must outlive a bad payload or a closed session
@@ -253,9 +258,7 @@ class ControllerNode:
         if getattr(local, "boosted", False) or not self.loop.sched_fifo:
             return
         local.boosted = True
-        fifo = self.loop.config.sched_fifo_priority
-        with contextlib.suppress(OSError, AttributeError, TypeError):
-            os.sched_setscheduler(threading.get_native_id(), os.SCHED_FIFO, os.sched_param(fifo))
+        raise_thread_priority(self.loop.config.sched_fifo_priority, None)
 
     def _on_target(self, sample: Any) -> None:
         self._boost()

@@ -22,35 +22,39 @@ def job(seq, replies=(), slow=False):
     return _Job(seq, {}, list(replies), full=True, slow=slow)
 
 
-def test_the_outbox_drops_only_loop_rate_states_and_counts_them():
+def test_the_outbox_sends_answers_first_and_drops_only_the_oldest_loop_rate_states():
     gate, sent = threading.Event(), []
 
     def send(j):
         gate.wait(5.0)
-        sent.append(j.snap)
+        sent.append((j.snap, bool(j.replies), j.slow, j.full))
 
     box = _Outbox(send, depth=10)
     box.start()
     try:
         box.offer(job(0))  # taken by the thread, which then waits at the gate
         deadline = time.monotonic() + 5.0
-        while box._jobs and time.monotonic() < deadline:
+        while box._bulk and time.monotonic() < deadline:
             time.sleep(0.001)
-        box.offer(job(1, replies=["query"]))
-        box.offer(job(2, slow=True))
-        for seq in range(3, 23):
+        for seq in range(1, 21):
             box.offer(job(seq))
-        assert box.dropped == 12  # 22 waiting, depth 10: the 12 oldest loop-rate-only ones
+        box.offer(job(21, replies=["query"]))
+        box.offer(job(22, slow=True))
+        assert box.dropped == 12  # 22 loop-rate states waiting, depth 10: the 12 oldest
         gate.set()
         deadline = time.monotonic() + 5.0
-        while len(sent) < 11 and time.monotonic() < deadline:
+        while len(sent) < 13 and time.monotonic() < deadline:
             time.sleep(0.001)
     finally:
         gate.set()
         left = box.stop()
     assert left == []
-    # The reply and the decimated state went out, in order, with the 8 newest states.
-    assert sent == [0, 1, 2, *range(15, 23)]
+    # The answer and the decimated state first (without their loop-rate copies), then the
+    # 10 newest loop-rate states in order, the copies of 21 and 22 among them.
+    assert sent[0] == (0, False, False, True)
+    assert sent[1] == (21, True, False, False) and sent[2] == (22, False, True, False)
+    assert [s[0] for s in sent[3:]] == list(range(13, 23))
+    assert all(s[3] and not s[1] and not s[2] for s in sent[3:])
 
 
 @pytest.fixture
@@ -149,7 +153,8 @@ def test_a_silent_server_stops_the_arms_even_while_its_token_stays(
         snap = loop.snapshot()
         assert snap.fault_code == "SERVER_SILENT" and "no heartbeat" in snap.fault, snap.fault
         assert not snap.engaged
-        assert time.monotonic() - t0 >= 1.0
+        # Not before the timeout: the last heartbeat went out up to one 20 ms beat before t0.
+        assert time.monotonic() - t0 >= 1.0 - 0.025
     finally:
         streaming.clear()
         thread.join(2.0)
