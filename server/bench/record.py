@@ -146,9 +146,15 @@ def _served(args: argparse.Namespace) -> tuple[list[dict[str, Any]], Path, str, 
             raise SystemExit("bench record: no state from the controller within 30 s")
         gen.start()
         time.sleep(1.0)
-        c.post("/api/v1/teleop/reset")
-        r = c.post("/api/v1/teleop/engage")
-        if r.status_code != 200:
+        for _ in range(10):
+            # A controller still building its model may have gone quiet for a moment: the
+            # latched CONTROLLER_LOST needs the reset an operator would do.
+            c.post("/api/v1/teleop/reset")
+            r = c.post("/api/v1/teleop/engage")
+            if r.status_code == 200:
+                break
+            time.sleep(0.5)
+        else:
             raise SystemExit(f"bench record: engage refused: {r.text}")
 
         def writer_cpu_s() -> float:
