@@ -18,6 +18,9 @@ from typing import Any
 
 from server.errors import SettingsError
 
+SWITCH_INTERVAL_S = 0.0005
+"""Python's thread switch interval in serve (see `run`)."""
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
     add = parser.add_argument
@@ -174,6 +177,10 @@ def run(args: argparse.Namespace) -> int:
         finally:
             task.cancel()
 
+    # The event loop shares the GIL with Zenoh's callbacks, the recorder's feeder, the UI and
+    # admission checks: Python's default 5 ms switch interval lets any of them hold a target
+    # PUT or an e-stop that long; the controller's loop thread uses the same 0.5 ms.
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     try:
         # uvicorn's loop factory: uvloop when installed, like `uvicorn.run`.
         factory = getattr(config, "get_loop_factory", lambda: None)()
