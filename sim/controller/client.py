@@ -119,6 +119,7 @@ class ControllerClient:
         self._listeners: list[Callable[[LoopSnapshot], None]] = []
         self._sources: dict[int, str] = {}  # seq -> source of the latest targets sent
         self._fast_sub: Any = None  # the loop-rate state, declared while someone listens
+        self._fast_latest: dict[str, LoopSnapshot] = {}  # per controller, while listened to
         self.running = False
 
     # ------------------------------------------------------------------ lifecycle
@@ -250,9 +251,9 @@ class ControllerClient:
         """Nothing to yield to: the loop runs in another process."""
 
     def add_listener(self, callback: Any) -> None:
-        """Call `callback(snapshot)` with every state a controller publishes at its loop rate
-        (each controller's own arms; a recorder is such a listener). Runs on Zenoh's thread:
-        keep it short."""
+        """Call `callback(snapshot)` at the loop rate of the controller that drives the primary,
+        with every arm of the cell (the others' latest states; a recorder is such a listener).
+        Runs on Zenoh's thread: keep it short."""
         with self._lock:
             self._listeners.append(callback)
             if self._fast_sub is None and self._session is not None:
@@ -267,6 +268,7 @@ class ControllerClient:
             sub, idle = self._fast_sub, not self._listeners
             if idle:
                 self._fast_sub = None
+                self._fast_latest.clear()
         if idle and sub is not None:
             with contextlib.suppress(Exception):
                 sub.undeclare()
@@ -276,9 +278,25 @@ class ControllerClient:
             snap = snapshot_from_dict(orjson.loads(sample.payload.to_bytes()))
         except (ValueError, KeyError, TypeError):
             return
+        cid = self.keys.controller_of(str(sample.key_expr)) or "?"
+        primary = self.cell.primary.name
         with self._lock:
             listeners = list(self._listeners)
             source = self._sources.get(snap.target_seq)
+            # Several controllers: one frame per tick of the primary's controller, with every
+            # other arm's latest state (at most one of its ticks old), so a listener sees the
+            # whole cell at one rate and one seq (the primary's controller's).
+            self._fast_latest[cid] = snap
+            if primary not in snap.robots:
+                return
+            if len(self._fast_latest) > 1:
+                robots = {}
+                for other in self._fast_latest.values():
+                    robots.update(other.robots)
+                robots.update(snap.robots)
+                snap = dataclasses.replace(
+                    snap, robots={a: robots[a] for a in self.cell.names if a in robots}
+                )
         if snap.operator_source is None and source is not None:
             snap = dataclasses.replace(snap, operator_source=source)
         for callback in listeners:

@@ -162,3 +162,44 @@ def test_a_silent_server_stops_the_arms_even_while_its_token_stays(
         raw.close()
         node.stop()
         backend.close()
+
+
+def test_two_controllers_reach_a_listener_as_one_cell_at_the_primarys_rate(
+    cell, paper_model, paper_ik_model
+):
+    """The arms split over two controllers (each its own twin): a listener gets one frame
+    per tick of the primary's controller, carrying both arms, its seq contiguous."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    made = []
+    client = ControllerClient(cell, ClientConfig(zenoh=ZenohConfig(mode="router", listen=(ep,))))
+    client.start()
+    try:
+        for cid, arm in (("c0", "left_arm"), ("c1", "right_arm")):
+            backend = MujocoBackend(cell, paper_model)
+            loop = ControlLoop(cell, backend, LoopConfig(), ik_model=paper_ik_model, arms=(arm,))
+            zc = ZenohConfig(mode="client", connect=(ep,))
+            node = ControllerNode(
+                loop, NodeConfig(zenoh=zc, controller_id=cid, server_timeout_s=5.0)
+            )
+            made.append((node.start(), backend))
+        deadline = time.monotonic() + 20.0
+        while len(client.snapshot().robots) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        got = []
+        client.add_listener(got.append)
+        deadline = time.monotonic() + 20.0
+        while len(got) < 300 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        client.remove_listener(got.append)
+        primary_state = made[0][0].state()
+    finally:
+        for node, backend in made:
+            node.stop()
+            backend.close()
+        client.close()
+    assert len(got) >= 300
+    assert all(set(s.robots) == {"left_arm", "right_arm"} for s in got[1:]), got[1].robots
+    seqs = [s.seq for s in got]
+    gaps = sum(b - a - 1 for a, b in itertools.pairwise(seqs))
+    assert all(b > a for a, b in itertools.pairwise(seqs))
+    assert gaps <= primary_state["states_dropped"], gaps
