@@ -113,7 +113,8 @@ def test_a_silent_server_stops_the_arms_even_while_its_token_stays(
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     backend = MujocoBackend(cell, paper_model)
-    loop = ControlLoop(cell, backend, LoopConfig(), ik_model=paper_ik_model)
+    # The target watchdog well after the server timeout: a starved stream must not trip first.
+    loop = ControlLoop(cell, backend, LoopConfig(watchdog_timeout_s=3.0), ik_model=paper_ik_model)
     config = NodeConfig(zenoh=ZenohConfig(mode="router", listen=(ep,)), server_timeout_s=1.0)
     node = ControllerNode(loop, config)
     node.start()
