@@ -40,6 +40,5 @@ async def _record(tmp: Path, duration_s: float) -> Path:
 
 @pytest.fixture(scope="session")
 def episode_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    pytest.importorskip("mujoco")
     tmp = tmp_path_factory.mktemp("episode")
     return anyio.run(_record, tmp, 4.0)
