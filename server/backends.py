@@ -18,7 +18,8 @@ if TYPE_CHECKING:
 
 
 def zenoh_config(zs: ZenohSettings) -> ZenohConfig:
-    """Map `ZenohSettings` into `sim.zenoh_backend.ZenohConfig`.
+    """The `sim.zenoh_backend.ZenohConfig` of `ZenohSettings` (the same fields, see
+    server/settings.py).
 
     The Zenoh JSON5 file is `zenoh.config_file` (`REPLICA_ZENOH__CONFIG_FILE`,
     `--zenoh-config`), or else the file named by `REPLICA_ZENOH_CONFIG`.
@@ -26,21 +27,11 @@ def zenoh_config(zs: ZenohSettings) -> ZenohConfig:
     from sim.errors import BackendError
     from sim.zenoh_backend import ZenohConfig
 
-    config_file = zs.config_file
-    if config_file is None and os.environ.get("REPLICA_ZENOH_CONFIG"):
-        config_file = Path(os.environ["REPLICA_ZENOH_CONFIG"])
+    fields = zs.model_dump()
+    if fields["config_file"] is None and os.environ.get("REPLICA_ZENOH_CONFIG"):
+        fields["config_file"] = Path(os.environ["REPLICA_ZENOH_CONFIG"])
     try:
-        return ZenohConfig(
-            mode=zs.mode,
-            connect=tuple(zs.connect),
-            listen=tuple(zs.listen),
-            config_file=config_file,
-            namespace_prefix=zs.namespace_prefix,
-            state_timeout_s=zs.state_timeout_s,
-            namespaces=dict(zs.namespaces),
-            joint_names={k: tuple(v) for k, v in zs.joint_names.items()},
-            gripper_joint=zs.gripper_joint,
-        )
+        return ZenohConfig(**fields)
     except BackendError as exc:
         from server.errors import SettingsError
 

@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field, create_model, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator, model_validator
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
@@ -22,7 +22,7 @@ from pydantic_settings import (
 # The loop settings a user may give: name -> (bounds, description). Their types and defaults
 # are `sim.LoopConfig`'s, declared once there (the box default once in `sim.config`);
 # `LoopSettings` is built from both, so the two cannot drift apart.
-_LOOP_SETTINGS: dict[str, tuple[dict[str, float], str]] = {
+_LOOP_SETTINGS: dict[str, tuple[dict[str, Any], str]] = {
     "rate_hz": ({"gt": 0, "le": 2000}, "Control loop rate [Hz]."),
     "kp": ({"gt": 0}, "Proportional gain of x_dot = kp (x - x_bar) [1/s]."),
     "feedforward": ({}, "Add J_Phi(p) v_primary to follower commands."),
@@ -42,45 +42,102 @@ _LOOP_SETTINGS: dict[str, tuple[dict[str, float], str]] = {
 }
 
 
-def _loop_settings_model() -> type[BaseModel]:
+def _settings_model(
+    name: str,
+    doc: str,
+    config: type,
+    spec: dict[str, tuple[dict[str, Any], str]],
+    types: dict[str, Any] | None = None,
+) -> type[BaseModel]:
+    """A pydantic model of the `spec` fields of the frozen dataclass `config`: their types and
+    defaults are the dataclass's (tuples read as lists and mappings as dicts, the shapes a TOML
+    file, an env var's JSON and `model_dump_json` carry), bounds and descriptions the spec's.
+    `types` narrows a field's type for users (a value the dataclass allows internally)."""
+    import dataclasses
     import typing
-    from dataclasses import fields
 
+    hints = typing.get_type_hints(config)
+    spec_fields: dict[str, Any] = {}
+    for f in dataclasses.fields(config):
+        if f.name not in spec:
+            continue
+        bounds, text = spec[f.name]
+        if f.default_factory is not dataclasses.MISSING:
+            default: dict[str, Any] = {"default_factory": f.default_factory}
+        else:
+            default = {"default": f.default}
+        hint = (types or {}).get(f.name, _settings_type(hints[f.name]))
+        spec_fields[f.name] = (hint, Field(description=text, **default, **bounds))
+    missing = sorted(set(spec) - set(spec_fields))
+    if missing:  # a renamed dataclass field must not silently drop its setting
+        raise TypeError(f"{name}: {config.__name__} has no fields {missing}")
+    return create_model(  # type: ignore[call-overload, no-any-return]
+        name,
+        __doc__=doc,
+        __module__=__name__,
+        # Defaults pass validation too, so a default `()` reads as `[]` like a given value.
+        __config__=ConfigDict(validate_default=True),
+        **spec_fields,
+    )
+
+
+def _settings_type(hint: Any) -> Any:
+    """The settings' type of a dataclass field's type: `tuple[X, ...]` -> `list[X]`,
+    `Mapping[K, V]` -> `dict[K, V]` (recursively), anything else as it is."""
+    import collections.abc
+    import typing
+
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
+        return list[_settings_type(args[0])]  # type: ignore[misc]
+    if origin in (collections.abc.Mapping, dict):
+        return dict[_settings_type(args[0]), _settings_type(args[1])]  # type: ignore[misc]
+    return hint
+
+
+def _loop_settings_model() -> type[BaseModel]:
     from sim.loop_config import LoopConfig
 
-    hints = typing.get_type_hints(LoopConfig)
-    defaults = {f.name: f.default for f in fields(LoopConfig)}
-    spec: dict[str, Any] = {
-        name: (hints[name], Field(defaults[name], description=text, **bounds))  # type: ignore[arg-type]
-        for name, (bounds, text) in _LOOP_SETTINGS.items()
-    }
-    return create_model(  # type: ignore[call-overload, no-any-return]
+    return _settings_model(
         "LoopSettings",
-        __doc__="Control loop and safety (see sim/); env: `REPLICA_CONTROL__RATE_HZ=250`.",
-        __module__=__name__,
-        **spec,
+        "Control loop and safety (see sim/); env: `REPLICA_CONTROL__RATE_HZ=250`.",
+        LoopConfig,
+        _LOOP_SETTINGS,
     )
 
 
 LoopSettings = _loop_settings_model()
 
+# The Zenoh settings: name -> (bounds, description). Their types and defaults are
+# `sim.ZenohConfig`'s, declared once there; the server builds that with
+# `ZenohConfig(**settings.zenoh.model_dump())` (see server/backends.py).
+_ZENOH_SETTINGS: dict[str, tuple[dict[str, Any], str]] = {
+    "config_file": ({}, "Zenoh JSON5 configuration file."),
+    "mode": ({}, "peer or client."),
+    "connect": ({}, "Endpoints to connect to."),
+    "listen": ({}, "Endpoints to listen on."),
+    "namespace_prefix": ({}, "Bridge namespace prefixed to every key."),
+    "state_timeout_s": ({"gt": 0}, "Joint states older than this: fault."),
+    "namespaces": ({}, "Robot -> ROS namespace of its driver (default: name)."),
+    "joint_names": ({}, "Robot -> joint names (default: the UR driver's)."),
+    "gripper_joint": ({}, "Gripper joint name in joint_states."),
+}
 
-class ZenohSettings(BaseModel):
-    """Zenoh transport for real arms (backend = "zenoh")."""
 
-    config_file: Path | None = Field(None, description="Zenoh JSON5 configuration file.")
-    mode: Literal["peer", "client"] = "peer"
-    connect: list[str] = Field(default_factory=list, description="Endpoints to connect to.")
-    listen: list[str] = Field(default_factory=list, description="Endpoints to listen on.")
-    namespace_prefix: str = Field("", description="Bridge namespace prefixed to every key.")
-    state_timeout_s: float = Field(0.1, gt=0, description="Joint states older than this: fault.")
-    namespaces: dict[str, str] = Field(
-        default_factory=dict, description="Robot -> ROS namespace of its driver (default: name)."
+def _zenoh_settings_model() -> type[BaseModel]:
+    from sim.zenoh_session import ZenohConfig
+
+    return _settings_model(
+        "ZenohSettings",
+        'Zenoh transport for real arms (backend = "zenoh"); env: `REPLICA_ZENOH__MODE=client`.',
+        ZenohConfig,
+        _ZENOH_SETTINGS,
+        # A router is what serve's own controller link is; the arms' link is peer or client.
+        types={"mode": Literal["peer", "client"]},
     )
-    joint_names: dict[str, list[str]] = Field(
-        default_factory=dict, description="Robot -> joint names (default: the UR driver's)."
-    )
-    gripper_joint: str = Field("gripper", description="Gripper joint name in joint_states.")
+
+
+ZenohSettings = _zenoh_settings_model()
 
 
 class ControllerSettings(BaseModel):
@@ -184,7 +241,7 @@ class Settings(BaseSettings):
     menagerie_dir: Path | None = Field(None, description="MuJoCo Menagerie folder (optional).")
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     control: LoopSettings = Field(default_factory=LoopSettings)  # type: ignore[valid-type]
-    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)  # type: ignore[valid-type]
     controller: ControllerSettings = Field(default_factory=ControllerSettings)
 
     @field_validator("api_token")

@@ -32,7 +32,8 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:0"
 
 @dataclass(frozen=True)
 class ZenohConfig:
-    """How to reach the arms over Zenoh (mirrors `server.settings.ZenohSettings`).
+    """How to reach the arms over Zenoh: the one declaration of these settings
+    (`server.settings.ZenohSettings` takes its types and defaults from the fields below).
 
     mode: "peer" | "client" | "router"; ignored when `config_file` sets a mode.
     connect, listen: explicit endpoints (`tcp/127.0.0.1:7447`); a peer or router without
@@ -57,6 +58,14 @@ class ZenohConfig:
     state_timeout_s: float = 0.1
 
     def __post_init__(self) -> None:
+        # Settings arrive as lists and dicts (TOML, JSON); the config keeps immutable tuples.
+        object.__setattr__(self, "connect", tuple(self.connect))
+        object.__setattr__(self, "listen", tuple(self.listen))
+        object.__setattr__(self, "namespaces", dict(self.namespaces))
+        joints = {str(robot): tuple(names) for robot, names in dict(self.joint_names).items()}
+        object.__setattr__(self, "joint_names", joints)
+        if self.config_file is not None:
+            object.__setattr__(self, "config_file", Path(self.config_file))
         if self.mode not in ("peer", "client", "router"):
             raise BackendError(f"zenoh.mode: '{self.mode}' is not peer, client or router")
         if not self.state_timeout_s > 0:
