@@ -12,11 +12,9 @@ import argparse
 import http.client
 import json
 import os
-import re
 import secrets
 import shutil
 import statistics
-import subprocess
 import sys
 import tempfile
 import threading
@@ -29,6 +27,7 @@ from urllib.parse import urlsplit
 import numpy as np
 
 from server.bench.report import add_output_arguments, format_table, write_json
+from server.child_process import ChildNotReadyError, ChildProcess
 from server.errors import ServerError
 
 TARGETS = {
@@ -114,55 +113,36 @@ class Api:
 class Server:
     url: str
     token: str
-    proc: subprocess.Popen[str] | None = None
+    child: ChildProcess | None = None
     data_dir: Path | None = None
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
+        if self.child is not None:
+            self.child.stop(20.0)
         if self.data_dir is not None:
             shutil.rmtree(self.data_dir, ignore_errors=True)
 
 
 def start_server(*extra: str, timeout_s: float = 180.0) -> Server:
     """`replica serve --no-ui --port 0` in a temporary data folder; waits until ready."""
-    from server.lifeline import on_parent_death
-
     data_dir = Path(tempfile.mkdtemp(prefix="replica-bench-"))
     token = secrets.token_urlsafe(24)
     env = {**os.environ, "REPLICA_API_TOKEN": token}
     cmd = [sys.executable, "-m", "server.cli", "serve", "--no-ui", "--port", "0"]
-    proc = subprocess.Popen(
-        [*cmd, "--data-dir", str(data_dir), "--log-level", "warning", *extra],
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        cwd=Path(__file__).resolve().parents[2],
-        preexec_fn=on_parent_death(),  # no orphan server when the bench is killed
-    )
-    server = Server(url="", token=token, proc=proc, data_dir=data_dir)
-    lines: list[str] = []
-    deadline = time.monotonic() + timeout_s
-    assert proc.stdout is not None
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            break
-        lines.append(line)
-        m = re.search(r"REST (http://\S+)/api/v1", line)
-        if m:
-            server.url = m.group(1)
-        if line.startswith("replica: ready"):
-            threading.Thread(target=lambda: [None for _ in proc.stdout], daemon=True).start()
-            return server
-    server.stop()
-    raise ServerError("bench api: replica serve did not start:\n" + "".join(lines[-30:]))
+    cmd += ["--data-dir", str(data_dir), "--log-level", "warning", *extra]
+    child = ChildProcess(cmd, "replica: ready", env=env, name="replica serve")
+    server = Server(url="", token=token, child=child, data_dir=data_dir)
+    try:
+        child.wait_ready(timeout_s)
+    except ChildNotReadyError as exc:
+        server.stop()
+        raise ServerError(f"bench api: {exc}") from None
+    m = child.search(r"REST (http://\S+)/api/v1")
+    if m is None:
+        server.stop()
+        raise ServerError("bench api: replica serve printed no REST address:\n" + child.output())
+    server.url = m.group(1)
+    return server
 
 
 def _pct(samples_s: list[float], q: float) -> float:

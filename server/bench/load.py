@@ -28,7 +28,6 @@ import json
 import math
 import multiprocessing
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -196,41 +195,25 @@ class _Serve:
             "REPLICA_CONTROLLER__LISTEN": json.dumps([link]),
             "REPLICA_CONTROLLER__IN_PROCESS": "true" if in_process else "false",
         }
-        from server.lifeline import on_parent_death
+        from server.child_process import ChildNotReadyError, ChildProcess
 
-        self.proc = subprocess.Popen(
-            args,
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            preexec_fn=on_parent_death(),
+        self.child = ChildProcess(args, "replica: ready", env=env, name="replica serve")
+        try:
+            self.child.wait_ready(600.0)
+        except ChildNotReadyError as exc:
+            raise SystemExit(f"bench load: {exc}") from None
+        rest, ui_url = (
+            self.child.search(r"REST (http://\S+)/api/v1"),
+            self.child.search(r"UI\s+(http://\S+)"),
         )
-        self.url = self.ui_url = ""
-        assert self.proc.stdout is not None
-        lines = []
-        for line in self.proc.stdout:
-            lines.append(line)
-            m = re.search(r"REST (http://\S+)/api/v1", line)
-            if m:
-                self.url = m.group(1)
-            m = re.search(r"UI\s+(http://\S+)", line)
-            if m:
-                self.ui_url = m.group(1)
-            if line.startswith("replica: ready"):
-                break
-        if not self.url:
+        if rest is None:
             self.stop()
-            raise SystemExit("bench load: replica serve did not start:\n" + "".join(lines))
-        threading.Thread(target=lambda: [None for _ in self.proc.stdout], daemon=True).start()
+            raise SystemExit("bench load: replica serve did not start:\n" + self.child.output())
+        self.url = rest.group(1)
+        self.ui_url = "" if ui_url is None else ui_url.group(1)
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
+        self.child.stop(20.0)
 
 
 class _Watch:

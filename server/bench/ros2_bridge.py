@@ -11,17 +11,14 @@ reads the one config file docker/compose.yaml mounts, with the same command-line
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import os
 import random
 import shutil
-import signal
-import subprocess
 import sys
-import threading
 from collections.abc import Iterator
 from pathlib import Path
 
+from server.child_process import ChildProcess
 from server.errors import ServerError
 
 REPO = Path(__file__).resolve().parents[2]
@@ -30,7 +27,6 @@ BRIDGE_CACHE = Path(
     os.environ.get("REPLICA_INTEROP_CACHE", Path.home() / ".cache" / "replica" / "interop")
 )
 BRIDGE_BINARY = BRIDGE_CACHE / "target" / "release" / "replica-ros2dds-bridge"
-_PR_SET_PDEATHSIG = 1
 
 # Loopback only: no multicast, the local host as the one static peer (what rmw_cyclonedds does
 # for ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST), and the loopback interface for the data. The
@@ -74,70 +70,17 @@ def dds_env(domain: int) -> dict[str, str]:
     }
 
 
-class Child:
-    """A child process whose stdout and stderr are drained into `lines`; `ready` when a line
-    starts with `marker`."""
-
-    def __init__(self, args: list[str], marker: str, env: dict[str, str]) -> None:
-        self.args = args
-        self.lines: list[str] = []
-        self._marker = marker
-        self._ready = threading.Event()
-        self.proc = subprocess.Popen(
-            args,
-            cwd=REPO,
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            preexec_fn=_die_with_parent,
-        )
-        threading.Thread(target=self._drain, daemon=True).start()
-
-    def _drain(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.lines.append(line)
-            if line.startswith(self._marker):
-                self._ready.set()
-
-    def wait_ready(self, timeout_s: float = 60.0) -> Child:
-        if not self._ready.wait(timeout_s):
-            self.stop()
-            tail = "".join(self.lines)[-3000:]
-            raise ServerError(f"{Path(self.args[0]).name}: not ready within {timeout_s} s {tail}")
-        return self
-
-    def stop(self, timeout_s: float = 10.0) -> int | None:
-        """SIGTERM, then SIGKILL after timeout_s; returns the exit code."""
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout_s)
-        return self.proc.returncode
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(10)
-
-
-def _die_with_parent() -> None:
-    """In the child before exec: SIGTERM when the parent dies, even by SIGKILL (Linux)."""
-    with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+# Kept under its old name: the bench and the interop tests know the bridge's processes as this.
+Child = ChildProcess
 
 
 def start_bridge(
     endpoint: str, domain: int, *, namespace: str = "/", config: Path = BRIDGE_CONFIG
-) -> Child:
+) -> ChildProcess:
     """The bridge as a router listening on `endpoint` (loopback), ready when returned."""
     args = [str(bridge_binary()), "--config", str(config), "--mode", "router"]
     args += ["--listen", endpoint, "--no-multicast-scouting", "--namespace", namespace]
-    return Child(args, "replica-ros2dds-bridge: ready", dds_env(domain)).wait_ready()
+    return ChildProcess(args, "replica-ros2dds-bridge: ready", env=dds_env(domain)).wait_ready()
 
 
 def start_driver(
@@ -146,19 +89,19 @@ def start_driver(
     *,
     extra: tuple[str, ...] = (),
     record: Path | None = None,
-) -> Child:
+) -> ChildProcess:
     """`python -m interop.dds_driver` on `domain`, ready (its DDS entities exist) when returned."""
     args = [sys.executable, "-m", "interop.dds_driver", "--robots", robots]
     args += ["--domain", str(domain), *extra]
     if record is not None:
         args += ["--record", str(record)]
-    return Child(args, "dds-driver: ready", dds_env(domain)).wait_ready(120.0)
+    return ChildProcess(args, "dds-driver: ready", env=dds_env(domain)).wait_ready(120.0)
 
 
 @contextlib.contextmanager
 def bridge_and_driver(
     endpoint: str, robots: str, *, record: Path | None = None, namespace: str = "/"
-) -> Iterator[tuple[Child, Child]]:
+) -> Iterator[tuple[ChildProcess, ChildProcess]]:
     """Bridge (router on `endpoint`) and driver on a private domain; both stopped afterwards."""
     domain = private_domain()
     bridge = start_bridge(endpoint, domain, namespace=namespace)

@@ -19,12 +19,8 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import os
-import signal
 import socket
-import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -33,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from server.bench.report import add_output_arguments, format_table, write_json
+from server.child_process import ChildProcess
 
 TARGET_P99_MS = 2.0
 TARGET_BRIDGE_P99_MS = 3.0
@@ -68,53 +65,18 @@ def robot_sim_process(
     extra: tuple[str, ...] = (),
     ready_timeout_s: float = 60.0,
     cell: Path | None = None,
-) -> Iterator[subprocess.Popen[str]]:
-    """`replica robot-sim` listening on `endpoint`, ready when yielded; always terminated."""
-    from server.errors import ServerError
-
+) -> Iterator[ChildProcess]:
+    """`replica robot-sim` listening on `endpoint`, ready when yielded; always stopped (and
+    gone with the bench if the bench is killed)."""
     cmd = [sys.executable, "-m", "server.cli", "robot-sim", "--robots", robots]
     if cell is not None:
         cmd += ["--cell", str(cell)]
     cmd += ["--zenoh-listen", endpoint, *extra]
-    from server.lifeline import on_parent_death
-
-    proc = subprocess.Popen(
-        cmd,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=dict(os.environ),
-        preexec_fn=on_parent_death(),  # no orphan robot-sim when the bench is killed
-    )
+    child = ChildProcess(cmd, "robot-sim: ready", name="robot-sim")
     try:
-        _wait_ready(proc, ready_timeout_s)
-        yield proc
-    except TimeoutError as exc:
-        raise ServerError(f"robot-sim: {exc}") from None
+        yield child.wait_ready(ready_timeout_s)
     finally:
-        stop_process(proc)
-
-
-def _wait_ready(proc: subprocess.Popen[str], timeout_s: float) -> None:
-    box: list[str] = []
-    reader = threading.Thread(target=lambda: box.append(proc.stdout.readline()), daemon=True)
-    reader.start()
-    reader.join(timeout_s)
-    if not box or not box[0].startswith("robot-sim: ready"):
-        err = ""
-        if proc.poll() is not None and proc.stderr is not None:
-            err = proc.stderr.read()[-2000:]
-        raise TimeoutError(f"not ready within {timeout_s} s {err}".strip())
-
-
-def stop_process(proc: subprocess.Popen[str], timeout_s: float = 5.0) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout_s)
+        child.stop(5.0)
 
 
 def _cpu_s(proc: Any) -> float:
@@ -412,7 +374,7 @@ def run(args: argparse.Namespace) -> int:
             duration_s=args.duration,
             warmup_s=args.warmup,
             rate_hz=args.rate_hz,
-            sim_pid=proc.pid,
+            sim_pid=proc.proc.pid,
             cell=cell,
         )
     res["robot_sim_tick"] = "fixed" if args.fixed_rate else "on-command"

@@ -4,11 +4,8 @@ and a real `replica serve` subprocess on a free loopback port."""
 from __future__ import annotations
 
 import os
-import re
-import signal
 import subprocess
 import sys
-import time
 from collections.abc import AsyncIterator, Iterator
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -18,6 +15,7 @@ import httpx
 import pytest
 
 from server.app import create_app
+from server.child_process import ChildProcess
 from server.settings import Settings, load_settings
 
 REPO = Path(__file__).resolve().parents[2]
@@ -122,61 +120,34 @@ class LiveServer:
         merged = {**os.environ, **given}
         # A None value removes the variable (e.g. to let the server generate its token).
         self.env = {k: v for k, v in merged.items() if v is not None}
-        self.proc: subprocess.Popen[str] | None = None
+        self.child: ChildProcess | None = None
         self.url = ""
-        self.output: list[str] = []
+
+    @property
+    def proc(self) -> subprocess.Popen[str] | None:
+        return None if self.child is None else self.child.proc
+
+    @property
+    def output(self) -> list[str]:
+        """Every line it printed (stdout and stderr), drained so the pipe never blocks it."""
+        return [] if self.child is None else self.child.lines
 
     def start(self, timeout_s: float = 60.0) -> LiveServer:
-        self.output = []
-        self.proc = subprocess.Popen(
-            self.args,
-            cwd=REPO,
-            env=self.env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        deadline = time.monotonic() + timeout_s
-        assert self.proc.stdout is not None
-        while time.monotonic() < deadline:
-            line = self.proc.stdout.readline()
-            if not line:
-                break
-            self.output.append(line)
-            m = re.search(r"REST (https?://\S+)/api/v1", line)
-            if m:
-                self.url = m.group(1)
-            if line.startswith("replica: ready"):
-                break
-        if not self.url or not self.output[-1].startswith("replica: ready"):
+        self.child = ChildProcess(self.args, "replica: ready", env=self.env, name="replica serve")
+        self.child.wait_ready(timeout_s)
+        m = self.child.search(r"REST (https?://\S+)/api/v1")
+        if m is None:
             self.stop()
-            raise AssertionError("replica serve did not start:\n" + "".join(self.output))
-        # Keep reading so the pipe never fills up and blocks the server.
-        import threading
-
-        threading.Thread(target=self._drain, daemon=True).start()
+            raise AssertionError("replica serve printed no REST address:\n" + self.child.output())
+        self.url = m.group(1)
         return self
 
-    def _drain(self) -> None:
-        assert self.proc is not None and self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.output.append(line)
-
     def kill(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGKILL)
-            self.proc.wait(timeout=10)
+        if self.child is not None:
+            self.child.kill()
 
     def stop(self) -> int | None:
-        if self.proc is None:
-            return None
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                self.kill()
-        return self.proc.returncode
+        return None if self.child is None else self.child.stop(15.0)
 
 
 @pytest.fixture

@@ -8,16 +8,15 @@ import asyncio
 import json
 import os
 import signal
-import subprocess
 import sys
-import threading
 import time
 
 import httpx
 import numpy as np
 import pytest
 
-from tests.server.conftest import AUTH, REPO, TOKEN, LiveServer, api, make_settings
+from server.child_process import ChildProcess
+from tests.server.conftest import AUTH, TOKEN, LiveServer, api, make_settings
 
 pytest.importorskip("mujoco")
 pytest.importorskip("zenoh")
@@ -65,27 +64,9 @@ class StateWatch:
         self.session.close()
 
 
-def start_controller(endpoint: str, cid: str = "far") -> subprocess.Popen[str]:
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "server.cli", "controller", "--listen", endpoint, "--id", cid],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    assert proc.stdout is not None
-    deadline = time.monotonic() + 120
-    lines = []
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            break
-        lines.append(line)
-        if line.startswith("controller: ready"):
-            threading.Thread(target=lambda: proc.stdout.read(), daemon=True).start()
-            return proc
-    proc.kill()
-    raise AssertionError("controller did not start:\n" + "".join(lines))
+def start_controller(endpoint: str, cid: str = "far") -> ChildProcess:
+    args = [sys.executable, "-m", "server.cli", "controller", "--listen", endpoint, "--id", cid]
+    return ChildProcess(args, "controller: ready", name="controller").wait_ready(120)
 
 
 def serve(data_dir, *extra: str) -> LiveServer:
@@ -138,8 +119,7 @@ def test_remote_controller_stops_when_the_server_is_killed_and_resumes_after_res
     finally:
         srv.stop()
         watch.close()
-        ctl.send_signal(signal.SIGTERM)
-        assert ctl.wait(15) == 0
+        assert ctl.stop(15) == 0  # SIGTERM: a clean exit
 
 
 @pytest.mark.anyio

@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import signal
-import subprocess
 import sys
 import threading
 import time
@@ -17,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from server.child_process import ChildProcess
 from sim.zenoh_backend import ZenohBackend
 from sim.zenoh_session import ZenohConfig
 from tests.sim.test_zenoh_backend import free_endpoint, wait_until
@@ -40,56 +39,12 @@ def stale_ms(fault: str) -> float:
     return float(m.group(1))
 
 
-class Proc:
-    """A child process whose stdout is drained; `ready` when a line starts with `marker`."""
-
-    def __init__(self, args: list[str], marker: str, env: dict[str, str] | None = None) -> None:
-        self.lines: list[str] = []
-        self._ready = threading.Event()
-        self._marker = marker
-        self.proc = subprocess.Popen(
-            args,
-            cwd=REPO,
-            env={**os.environ, **(env or {})},
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        threading.Thread(target=self._drain, daemon=True).start()
-
-    def _drain(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.lines.append(line)
-            if line.startswith(self._marker):
-                self._ready.set()
-
-    def wait_ready(self, timeout_s: float = 90.0) -> Proc:
-        if not self._ready.wait(timeout_s):
-            self.stop()
-            pytest.fail(f"not ready within {timeout_s} s:\n{''.join(self.lines)[-3000:]}")
-        return self
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGKILL)
-            self.proc.wait(10)
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.kill()
-
-
-def robot_sim(*args: str) -> Proc:
+def robot_sim(*args: str) -> ChildProcess:
     cmd = [sys.executable, "-m", "server.cli", "robot-sim", "--robots", ",".join(ROBOTS), *args]
-    return Proc(cmd, "robot-sim: ready")
+    return ChildProcess(cmd, "robot-sim: ready", name="robot-sim")
 
 
-def router(endpoint: str) -> Proc:
+def router(endpoint: str) -> ChildProcess:
     code = (
         "import sys, time\n"
         "from sim.zenoh_session import ZenohConfig, open_session\n"
@@ -97,14 +52,13 @@ def router(endpoint: str) -> Proc:
         "print('router: ready', flush=True)\n"
         "time.sleep(3600)  # killed by the test fixture\n"
     )
-    p = Proc([sys.executable, "-c", code], "router: ready")
-    return p
+    return ChildProcess([sys.executable, "-c", code], "router: ready", name="router")
 
 
 @pytest.fixture
-def procs() -> Iterator[list[Proc]]:
+def procs() -> Iterator[list[ChildProcess]]:
     """Every child started by a test; all are killed afterwards, whatever happened."""
-    started: list[Proc] = []
+    started: list[ChildProcess] = []
     try:
         yield started
     finally:
@@ -234,18 +188,18 @@ def test_control_loop_follows_over_zenoh_and_stops_when_robot_sim_dies(procs, ce
 # --- replica serve --backend zenoh ------------------------------------------------------------
 
 
-def _serve(data_dir: Path, ep: str, env: dict[str, str] | None = None) -> tuple[Proc, str]:
+def _serve(data_dir: Path, ep: str, env: dict[str, str] | None = None) -> tuple[ChildProcess, str]:
     from tests.server.conftest import TOKEN
 
     cmd = [sys.executable, "-m", "server.cli", "serve", "--no-ui", "--port", "0"]
     cmd += ["--data-dir", str(data_dir), "--backend", "zenoh", "--zenoh-connect", ep]
     given = {"REPLICA_API_TOKEN": TOKEN, "REPLICA_QUALITY_SPACING_M": "0.1", **(env or {})}
-    p = Proc(cmd, "replica: ready", given)
+    p = ChildProcess(cmd, "replica: ready", env={**os.environ, **given}, name="serve")
     p.wait_ready(180)
-    import re
 
-    url = next(m.group(1) for ln in p.lines if (m := re.search(r"REST (http://\S+)/api/v1", ln)))
-    return p, url
+    m = p.search(r"REST (http://\S+)/api/v1")
+    assert m is not None, p.output()
+    return p, m.group(1)
 
 
 class Teleop:
@@ -318,7 +272,7 @@ def _follower_reaches(t: Teleop, primary: list[float], follower: list[float]) ->
     _until(close_enough, 60, "follower reaches its mapped target")
 
 
-def _end_to_end(procs: list[Proc], tmp_path: Path, mode: str) -> None:
+def _end_to_end(procs: list[ChildProcess], tmp_path: Path, mode: str) -> None:
     from tests.server.conftest import LEFT, RIGHT
 
     ep = free_endpoint()
@@ -381,9 +335,10 @@ def test_three_arm_cell_over_zenoh(procs, tmp_path):
     settle within 5 mm of their mapped targets."""
     cell = str(REPO / "sim" / "cells" / "three_arms.toml")
     ep = free_endpoint()
-    sim = Proc(
+    sim = ChildProcess(
         [sys.executable, "-m", "server.cli", "robot-sim", "--cell", cell, "--zenoh-listen", ep],
         "robot-sim: ready",
+        name="robot-sim",
     )
     procs.append(sim)
     sim.wait_ready()
