@@ -13,23 +13,12 @@ from __future__ import annotations
 import asyncio
 import logging
 import threading
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 log = logging.getLogger(__name__)
 TICKET_HEADER = "x-replica-ticket"
-# Panel widgets an observer does not get (attribute names of the UI's per-tab panel).
-DRIVING_WIDGETS = (
-    "take",
-    "release",
-    "engage",
-    "disengage",
-    "reset",
-    "gripper_open",
-    "gripper_close",
-    "target",
-    "nudge",
-)
 
 
 @dataclass(frozen=True)
@@ -71,10 +60,18 @@ def audit_action(what: str) -> tuple[str, str]:
 
 
 class TabAccess:
-    """The UI's register of who each tab (Viser client id) is."""
+    """The UI's register of who each tab (Viser client id) is.
 
-    def __init__(self, ui: Any) -> None:
-        self._ui = ui
+    control: the UI's `ControlArbiter`; server(): the running Viser server; notify(cid,
+    title, body): tell a tab.
+    """
+
+    def __init__(
+        self, control: Any, server: Callable[[], Any], notify: Callable[..., None]
+    ) -> None:
+        self._control = control
+        self._server = server
+        self._notify = notify
         self._port: AccessPort | None = None
         self._viewers: dict[int, Viewer] = {}
         self._who: dict[int, Any] = {}
@@ -82,7 +79,7 @@ class TabAccess:
 
     def attach(self, port: AccessPort) -> None:
         self._port = port
-        self._ui.control.on_change(lambda _state: self._show_who())
+        self._control.on_change(lambda _state: self._show_who())
 
     @property
     def enabled(self) -> bool:
@@ -96,29 +93,24 @@ class TabAccess:
         nobody logged in opened it."""
         if self._port is None:
             return True
-        viewer = self._port.viewer(_ticket(self._ui.server, cid))
+        viewer = self._port.viewer(_ticket(self._server(), cid))
         if viewer is None:
             log.warning("ui: tab %s came without a valid login ticket: closed", cid)
-            _close(self._ui.server, cid)
+            _close(self._server(), cid)
             return False
         with self._lock:
             self._viewers[cid] = viewer
         return True
 
-    def connected(self, panel: Any) -> None:
-        """The tab's panel is built: take an observer's driving controls away, show who."""
-        client = panel.client
+    def connected(self, client: Any, driving: Iterable[Any]) -> None:
+        """The tab's panel is built: take an observer's `driving` widgets away, show who."""
         cid = client.client_id
         viewer = self._viewers.get(cid)
         if self._port is None or viewer is None:
             return
         if not viewer.may_drive:
-            for name in DRIVING_WIDGETS:
-                widget = getattr(panel, name, None)
-                if widget is not None:
-                    widget.visible = False
-            for dropdown in panel.methods.values():
-                dropdown.visible = False
+            for widget in driving:
+                widget.visible = False
         self._who[cid] = client.gui.add_markdown(self._who_text(cid), order=-1000)
         self._show_who()
 
@@ -137,7 +129,7 @@ class TabAccess:
         if viewer is not None:
             action, detail = audit_action(what)
             self._port.record(viewer, action, detail, outcome="denied")
-        self._ui._notify(cid, f"{what} refused", "Your account may watch and stop, not drive.")
+        self._notify(cid, f"{what} refused", "Your account may watch and stop, not drive.")
         return False
 
     def record(self, cid: int, what: str, outcome: str = "ok") -> None:
@@ -151,13 +143,13 @@ class TabAccess:
             log.exception("ui: audit of %s failed", what)
 
     def release(self, cid: int) -> None:
-        if self._ui.control.state.holds(cid):
-            self._ui.control.release(cid)
+        if self._control.state.holds(cid):
+            self._control.release(cid)
             self.record(cid, "release control")
 
     def _who_text(self, cid: int) -> str:
         viewer = self._viewers.get(cid)
-        owner = self._ui.control.state.owner
+        owner = self._control.state.owner
         holder = self._viewers.get(owner) if owner is not None else None
         if owner is None:
             held = "nobody"

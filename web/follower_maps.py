@@ -2,14 +2,15 @@
 thread), its report, and its warped lattice (computed once per map, drawn per tab); map
 switches made elsewhere (REST) picked up from the loop's snapshots.
 
-A part of `web.ui.OperatorUI` (which it is mixed into): it uses the UI's state (`_active`,
-`_fitting`, `_map_ids`, `_lattice_cache`, `_lattice_jobs`, `_panels`, `_worker`) and its
-helpers (`_notify`, `_refresh_now`, `_call_quietly`), and nothing else.
+A part of `web.ui.OperatorUI`: it owns the follower folders of every tab, the active maps
+and the lattices; the UI hands it the map port, the worker and how to tell a tab.
 """
 
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -19,38 +20,107 @@ from web.lattice import Lattice, warped_lattice
 from web.ports import ActiveMap
 from web.posing import transform_points
 from web.status import report_markdown
-from web.widgets import label_of, method_from_label
+from web.tabs import Tabs
+from web.widgets import label_of, method_choices, method_from_label
 
 log = logging.getLogger("web.ui")
 
 
+@dataclass
+class _TabMaps:
+    """One tab's follower widgets."""
+
+    client: Any
+    methods: dict[str, Any] = field(default_factory=dict)
+    reports: dict[str, Any] = field(default_factory=dict)
+    lattice_boxes: dict[str, Any] = field(default_factory=dict)
+    lattices: dict[str, Any] = field(default_factory=dict)
+
+
 class FollowerMaps:
-    """Method pick, report and lattice of every follower (mixed into `OperatorUI`)."""
+    """Method pick, report and lattice of every follower, in every tab.
 
-    # Provided by OperatorUI.
-    _active: dict[str, ActiveMap | None]
-    _fitting: dict[str, str]
-    _map_ids: dict[str, Any]
-    _lattice_cache: dict[tuple[str, int], Lattice]
-    _lattice_jobs: dict[tuple[str, int], Any]
-    _panels: dict[int, Any]
-    _T_world_ws: dict[str, np.ndarray]
-    _worker: Any
-    _lock: Any
-    _choices: Any
-    maps: Any
-    control: Any
-    config: Any
-    cell: Any
+    maps: the `MapPort` (None: reports and lattices only, no method pick); may_command(cid):
+    whether tab cid may refit; notify(cid, title, body, error=True): tell a tab; refreshed():
+    called when a fit starts or ends (the widgets' states follow `fitting()`); record(cid,
+    what): the audit of a refit; worker: the UI's worker pool (fits and lattices).
+    """
 
-    def _notify(self, cid: int, title: str, body: str, *, error: bool = True) -> None:
-        raise NotImplementedError
+    def __init__(
+        self,
+        cell: Any,
+        config: Any,
+        maps: Any,
+        T_world_ws: dict[str, np.ndarray],
+        *,
+        may_command: Callable[[int], bool],
+        notify: Callable[..., None],
+        refreshed: Callable[[], None],
+        record: Callable[[int, str], None],
+    ) -> None:
+        self.cell = cell
+        self.config = config
+        self.maps = maps
+        self._T_world_ws = T_world_ws
+        self._may_command = may_command
+        self._notify = notify
+        self._refreshed = refreshed
+        self._record = record
+        self._choices = method_choices(maps.methods()) if maps is not None else ()
+        self._worker: Any = None
+        self._tabs = Tabs(_TabMaps)
+        self._active: dict[str, ActiveMap | None] = {}
+        self._fitting: dict[str, str] = {}
+        self._map_ids: dict[str, Any] = {}
+        self._lattice_cache: dict[tuple[str, int], Lattice] = {}
+        self._lattice_jobs: dict[tuple[str, int], Any] = {}
 
-    def _refresh_now(self) -> None:
-        raise NotImplementedError
+    def start(self, worker: Any) -> None:
+        """Read each follower's active map; fits and lattices go to `worker` from now on."""
+        self._worker = worker
+        if self.maps is not None:
+            for follower in self.cell.followers:
+                self._active[follower.name] = _quietly(lambda f=follower.name: self.maps.active(f))
 
-    def _call_quietly(self, fn: Any) -> Any:
-        raise NotImplementedError
+    def stop(self) -> None:
+        self._worker = None
+
+    def build(self, client: Any) -> None:
+        """A folder per follower in tab `client` (inside its current GUI container)."""
+        gui = client.gui
+        cid = client.client_id
+        tab = self._tabs.of(client)
+        labels = [label for _m, label in self._choices]
+        for follower in self.cell.followers:
+            name = follower.name
+            with gui.add_folder(f"Follower {name}"):
+                if self.maps is not None and labels:
+                    active = self._active.get(name)
+                    initial = label_of(active.method) if active is not None else labels[0]
+                    labels_here = [*labels, initial] if initial not in labels else labels
+                    dropdown = gui.add_dropdown(
+                        "Method", labels_here, initial_value=initial, disabled=True
+                    )
+                    dropdown.on_update(lambda e, f=name: self._method_picked(cid, f, e))
+                    tab.methods[name] = dropdown
+                tab.reports[name] = gui.add_markdown(report_markdown(self._active.get(name)))
+                box = gui.add_checkbox("Warped lattice", initial_value=False)
+                box.on_update(lambda e, f=name: self._lattice_toggled(cid, f, e.target.value))
+                tab.lattice_boxes[name] = box
+
+    def forget(self, cid: int) -> None:
+        self._tabs.forget(cid)
+
+    def driving_widgets(self, cid: int) -> list[Any]:
+        """The widgets of tab cid an observer does not get (the method picks)."""
+        tab = self._tabs.get(cid)
+        return [] if tab is None else list(tab.methods.values())
+
+    def enable(self, cid: int, enabled: bool) -> None:
+        """Enable or disable tab cid's method picks."""
+        tab = self._tabs.get(cid)
+        for dropdown in () if tab is None else tab.methods.values():
+            dropdown.disabled = not enabled
 
     def _method_picked(self, cid: int, follower: str, event: Any) -> None:
         if event.client_id is None or self.maps is None:
@@ -63,7 +133,7 @@ class FollowerMaps:
         active = self._active.get(follower)
         if active is not None and active.method == method:
             return
-        if not self.control.may_command(cid):
+        if not self._may_command(cid):
             self._notify(cid, "method refused", "Take control first: another tab drives.")
             self._show_map(follower)
             return
@@ -73,7 +143,7 @@ class FollowerMaps:
             return
         self._fitting[follower] = label
         self._show_map(follower)
-        self._refresh_now()
+        self._refreshed()
         assert self._worker is not None
         self._worker.submit(self._refit, cid, follower, method)
 
@@ -89,11 +159,11 @@ class FollowerMaps:
         else:
             self._active[follower] = active
             self._map_ids[follower] = active.map_id
-            self.access.record(cid, f"refit {follower} {method} map={active.map_id}")
+            self._record(cid, f"refit {follower} {method} map={active.map_id}")
         finally:
             self._fitting.pop(follower, None)
         self._show_map(follower)
-        self._refresh_now()
+        self._refreshed()
 
     def _show_map(self, follower: str) -> None:
         """Show the follower's active map (dropdown, report, lattice) in every tab."""
@@ -102,9 +172,7 @@ class FollowerMaps:
         text = report_markdown(active)
         if fitting is not None:
             text = f"_Fitting {fitting}…_  \n" + text
-        with self._lock:
-            panels = list(self._panels.values())
-        for panel in panels:
+        for panel in self._tabs.all():
             dropdown = panel.methods.get(follower)
             if dropdown is not None and active is not None and fitting is None:
                 label = label_of(active.method)
@@ -119,7 +187,7 @@ class FollowerMaps:
                 self._lattice_toggled(panel.client.client_id, follower, True)
 
     def _lattice_toggled(self, cid: int, follower: str, on: bool) -> None:
-        panel = self._panels.get(cid)
+        panel = self._tabs.get(cid)
         if panel is None:
             return
         old = panel.lattices.pop(follower, None)
@@ -160,7 +228,7 @@ class FollowerMaps:
             self._lattice_jobs.pop(key, None)
 
     def _lattice_ready(self, cid: int, follower: str) -> None:
-        panel = self._panels.get(cid)
+        panel = self._tabs.get(cid)
         if panel is None:
             return
         box = panel.lattice_boxes.get(follower)
@@ -199,14 +267,14 @@ class FollowerMaps:
 
     def lattice_shown(self, client_id: int, follower: str) -> bool:
         """Whether tab `client_id` currently draws the follower's warped lattice."""
-        panel = self._panels.get(client_id)
+        panel = self._tabs.get(client_id)
         return panel is not None and follower in panel.lattices
 
     def fitting(self) -> dict[str, str]:
         """follower -> label of the method being fitted, for fits in progress."""
         return dict(self._fitting)
 
-    def _watch_maps(self, snap: Any) -> None:
+    def watch(self, snap: Any) -> None:
         """Pick up map switches made elsewhere (REST) from the snapshot's map ids."""
         if self.maps is None or snap is None or self._worker is None:
             return
@@ -221,7 +289,7 @@ class FollowerMaps:
 
     def _reload_map(self, follower: str) -> None:
         assert self.maps is not None
-        active = self._call_quietly(lambda: self.maps.active(follower))  # type: ignore[union-attr]
+        active = _quietly(lambda: self.maps.active(follower))
         current = self._active.get(follower)
         if active is None and current is None:
             return
@@ -234,3 +302,11 @@ class FollowerMaps:
             return
         self._active[follower] = active
         self._show_map(follower)
+
+
+def _quietly(fn: Callable[[], Any]) -> Any:
+    try:
+        return fn()
+    except Exception:
+        log.exception("ui: call failed")
+        return None

@@ -2,13 +2,12 @@
 target frame, a target frame and error line per follower (built once, shared by every tab),
 and their posing from the loop's snapshots (the UI's own thread, at `pose_rate_hz`).
 
-A part of `web.ui.OperatorUI` (mixed into it), using its state (`_server`, `_meshes`,
-`_poser`, `_asset_nodes`, `_static_posed`, `_pushed`, `_follower_nodes`, `_T_world_ws`,
-`_panels`) and `_current_target`.
+A part of `web.ui.OperatorUI`: it owns the scene's nodes and what was last sent to them.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -37,33 +36,36 @@ def keypoint_colour(name: str, index: int) -> tuple[int, int, int]:
 
 
 class SceneView:
-    """The shared scene and its posing (mixed into `OperatorUI`)."""
+    """The shared scene: built once on the server, posed from snapshots (the UI's thread).
 
-    # Provided by OperatorUI.
-    _server: Any
-    _meshes: Any
-    _poser: Any
-    _asset_nodes: dict[str, Any]
-    _static_posed: set[str]
-    _pushed: dict[str, Any]
-    _follower_nodes: dict[str, tuple[Any, Any]]
-    _T_world_ws: dict[str, np.ndarray]
-    _primary_frame: Any
-    _panels: dict[int, Any]
-    _lock: Any
-    cell: Any
-    teleop: Any
+    meshes, poser: the cell's meshes and their poser (web/meshes.py, web/posing.py);
+    pause: called between node updates so the control loop gets the GIL (the teleop port's
+    `yield_to_loop`, when it has one).
+    """
 
-    @property
-    def server(self) -> Any:
-        raise NotImplementedError
+    def __init__(
+        self,
+        cell: Any,
+        meshes: Any,
+        poser: Any,
+        T_world_ws: dict[str, np.ndarray],
+        pause: Callable[[], None] | None = None,
+    ) -> None:
+        self.cell = cell
+        self._meshes = meshes
+        self._poser = poser
+        self._T_world_ws = T_world_ws
+        self._pause = pause or _no_pause
+        self._server: Any = None
+        self._asset_nodes: dict[str, Any] = {}
+        self._static_posed: set[str] = set()
+        self._pushed: dict[str, Any] = {}
+        self._follower_nodes: dict[str, tuple[Any, Any]] = {}
+        self._primary_frame: Any = None
 
-    def _current_target(self) -> tuple[np.ndarray, np.ndarray] | None:
-        raise NotImplementedError
-
-    def _build_scene(self) -> None:
-        server = self.server
-        assert self._meshes is not None and self._poser is not None
+    def build(self, server: Any) -> None:
+        """Add the cell's nodes to `server`'s scene (every tab shares them)."""
+        self._server = server
         server.gui.configure_theme(control_width="large", dark_mode=False)
         server.scene.set_up_direction("+z")
         # Shadows cost a software-rendered (headless, GPU-less) browser most of its frame.
@@ -139,16 +141,18 @@ class SceneView:
             )
             self._follower_nodes[follower.name] = (frame, line)
 
-    def _pose(self, snap: Any) -> None:
+    def pose(self, snap: Any, also: Callable[[], None] | None = None) -> None:
+        """Re-pose the arms, the primary target and the follower targets from `snap`; `also`
+        runs inside the same atomic update (the tabs' gizmos)."""
         server = self._server
-        if server is None or self._poser is None:
+        if server is None:
             return
         joints = {
             name: np.asarray(robot.joint_positions, dtype=float)
             for name, robot in snap.robots.items()
             if robot.joint_positions is not None
         }
-        pause = getattr(self.teleop, "yield_to_loop", None) or _no_pause
+        pause = self._pause
         pause()
         poses = self._poser.pose(joints)
         with server.atomic():
@@ -179,9 +183,8 @@ class SceneView:
                     self._primary_frame.wxyz = transform_wxyz(T, primary.target_wxyz)
             else:
                 self._primary_frame.visible = False
-            current = self._current_target()
-            if current is not None:
-                self._sync_gizmos(transform_points(T, current[0]), transform_wxyz(T, current[1]))
+            if also is not None:
+                also()
             for name, (frame, line) in self._follower_nodes.items():
                 pause()
                 robot = snap.robots.get(name)
@@ -201,17 +204,6 @@ class SceneView:
                 # Rounded to 0.1 mm so a resting twin sends nothing.
                 line.points = np.round(np.stack([target, actual])[None], 4).astype(np.float32)
                 line.visible = True
-
-    def _sync_gizmos(self, p: np.ndarray, q: np.ndarray) -> None:
-        pose = (tuple(np.round(p, 6)), tuple(np.round(q, 6)))
-        with self._lock:
-            panels = list(self._panels.values())
-        for panel in panels:
-            if panel.gizmo is None or panel.dragging or panel.gizmo_pose == pose:
-                continue
-            panel.gizmo.position = p
-            panel.gizmo.wxyz = q
-            panel.gizmo_pose = pose
 
 
 def _no_pause() -> None:

@@ -111,7 +111,7 @@ def test_an_observer_sees_the_cell_and_may_estop_but_cannot_take_control(clear, 
         page.get_by_role("button", name="E-STOP", exact=True).click()
         wait_for(lambda: stack.snapshot().estop, 10, "the e-stop")
         # The server refuses an observer's take (a crafted message would land here too).
-        stack.ui._take(cid)
+        stack.ui.commands.take(cid)
         assert not stack.ui.control.may_command(cid)
         r = context.request.post(
             f"{stack.base_url}/api/v1/teleop/engage", headers={"Origin": stack.base_url}
