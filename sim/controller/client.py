@@ -28,13 +28,16 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import orjson
 
-from sim.config import CellConfig
+from sim.config import DEFAULT_BOX_HI_M, DEFAULT_BOX_LO_M, CellConfig
 from sim.controller.keys import Keys, close_session, encode_target
 from sim.errors import AdmissionError, SimError, TargetError
 from sim.faults import Fault
+from sim.loop_config import LoopConfig
 from sim.safety import SHOULDER_HEIGHT_M, Workspace, check_pose
 from sim.snapshot import LoopSnapshot, RobotSnapshot, snapshot_from_dict
+from sim.thread_priority import raise_thread_priority
 from sim.zenoh_session import ZenohConfig, open_session
 
 __all__ = ["ClientConfig", "ControllerClient", "ControllerError"]
@@ -44,6 +47,10 @@ _ERRORS: dict[str, type[SimError]] = {"TargetError": TargetError, "AdmissionErro
 
 class ControllerError(SimError):
     """A controller refused a command, or did not answer."""
+
+
+HEARTBEAT_FIFO_PRIORITY = 10
+"""SCHED_FIFO priority of the heartbeat thread: the controllers' loop threads' class."""
 
 
 @dataclass(frozen=True)
@@ -59,9 +66,9 @@ class ClientConfig:
     heartbeat_period_s: float = 0.05
     lost_timeout_s: float = 0.15
     command_timeout_s: float = 1.0
-    workspace_lo_m: tuple[float, float, float] = (0.2, -0.2, 0.85)
-    workspace_hi_m: tuple[float, float, float] = (1.0, 0.8, 1.45)
-    reach_m: float = 0.85
+    workspace_lo_m: tuple[float, float, float] = DEFAULT_BOX_LO_M
+    workspace_hi_m: tuple[float, float, float] = DEFAULT_BOX_HI_M
+    reach_m: float = LoopConfig.reach_m
 
 
 class _Remote:
@@ -112,6 +119,7 @@ class ControllerClient:
         self._listeners: list[Callable[[LoopSnapshot], None]] = []
         self._sources: dict[int, str] = {}  # seq -> source of the latest targets sent
         self._fast_sub: Any = None  # the loop-rate state, declared while someone listens
+        self._fast_latest: dict[str, LoopSnapshot] = {}  # per controller, while listened to
         self.running = False
 
     # ------------------------------------------------------------------ lifecycle
@@ -243,9 +251,9 @@ class ControllerClient:
         """Nothing to yield to: the loop runs in another process."""
 
     def add_listener(self, callback: Any) -> None:
-        """Call `callback(snapshot)` with every state a controller publishes at its loop rate
-        (each controller's own arms; a recorder is such a listener). Runs on Zenoh's thread:
-        keep it short."""
+        """Call `callback(snapshot)` at the loop rate of the controller that drives the primary,
+        with every arm of the cell (the others' latest states; a recorder is such a listener).
+        Runs on Zenoh's thread: keep it short."""
         with self._lock:
             self._listeners.append(callback)
             if self._fast_sub is None and self._session is not None:
@@ -260,18 +268,35 @@ class ControllerClient:
             sub, idle = self._fast_sub, not self._listeners
             if idle:
                 self._fast_sub = None
+                self._fast_latest.clear()
         if idle and sub is not None:
             with contextlib.suppress(Exception):
                 sub.undeclare()
 
     def _on_fast_state(self, sample: Any) -> None:
         try:
-            snap = snapshot_from_dict(json.loads(bytes(sample.payload.to_bytes())))
+            snap = snapshot_from_dict(orjson.loads(sample.payload.to_bytes()))
         except (ValueError, KeyError, TypeError):
             return
+        cid = self.keys.controller_of(str(sample.key_expr)) or "?"
+        primary = self.cell.primary.name
         with self._lock:
             listeners = list(self._listeners)
             source = self._sources.get(snap.target_seq)
+            # Several controllers: one frame per tick of the primary's controller, with every
+            # other arm's latest state (at most one of its ticks old), so a listener sees the
+            # whole cell at one rate and one seq (the primary's controller's).
+            self._fast_latest[cid] = snap
+            if primary not in snap.robots:
+                return
+            if len(self._fast_latest) > 1:
+                robots = {}
+                for other in self._fast_latest.values():
+                    robots.update(other.robots)
+                robots.update(snap.robots)
+                snap = dataclasses.replace(
+                    snap, robots={a: robots[a] for a in self.cell.names if a in robots}
+                )
         if snap.operator_source is None and source is not None:
             snap = dataclasses.replace(snap, operator_source=source)
         for callback in listeners:
@@ -299,7 +324,7 @@ class ControllerClient:
             if ok is None:
                 continue
             try:
-                msg = json.loads(bytes(ok.payload.to_bytes()))
+                msg = orjson.loads(ok.payload.to_bytes())
             except ValueError:
                 continue
             cid = self.keys.controller_of(str(ok.key_expr)) or "?"
@@ -379,6 +404,12 @@ class ControllerClient:
 
     # ------------------------------------------------------------------ internals
     def _beat(self) -> None:
+        # The controllers stop the arms after 0.2 s without a heartbeat: on a saturated
+        # machine a normal thread can wait that long for a core. SCHED_FIFO where the process
+        # may (it runs ~20 us of Python every 50 ms), else a nice value above the rest.
+        fifo, _ = raise_thread_priority(HEARTBEAT_FIFO_PRIORITY, None)
+        if not fifo:
+            raise_thread_priority(None, -10)
         key = self.keys.heartbeat
         period = self.config.heartbeat_period_s
         while not self._stop.wait(period):
@@ -390,7 +421,7 @@ class ControllerClient:
         if cid is None:
             return
         with contextlib.suppress(ValueError, KeyError, TypeError):
-            self._store(cid, json.loads(bytes(sample.payload.to_bytes())))
+            self._store(cid, orjson.loads(sample.payload.to_bytes()))
 
     def _store(self, cid: str, msg: Mapping[str, Any]) -> None:
         snap = snapshot_from_dict(msg)

@@ -3,7 +3,9 @@
 It subscribes to the cell's primary target and the server heartbeat, answers commands (each
 reply is the state after the command took effect: sent once the first tick that applied it
 has run), publishes its state every tick (only while someone subscribes) and decimated, and
-holds a liveliness token. No web request shares its process, so none can delay a tick.
+holds a liveliness token. No web request shares its process, so none can delay a tick; the
+loop's thread only decides what goes out after a tick, and a publisher thread encodes and
+sends it (`_Outbox`), so a recorder subscribing to every tick costs the tick nothing.
 
 Safety across the process boundary:
 - e-stop: the command's callback sends zero velocity to every arm at once (Zenoh's thread),
@@ -20,7 +22,6 @@ import contextlib
 import json
 import logging
 import math
-import os
 import threading
 import time
 from collections import deque
@@ -28,11 +29,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import orjson
 
 from sim.controller.keys import Keys, check_key_name, close_session, decode_target
 from sim.errors import SimError
 from sim.faults import Fault
 from sim.snapshot import LoopSnapshot, snapshot_to_dict
+from sim.thread_priority import raise_thread_priority
 from sim.zenoh_session import ZenohConfig, open_session
 
 __all__ = ["ControllerNode", "NodeConfig"]
@@ -99,6 +102,77 @@ class _Latency:
         }
 
 
+@dataclass
+class _Job:
+    """What goes out after one tick: its snapshot, the extras of the payload, the commands
+    to answer, and whether the loop-rate and decimated keys get it."""
+
+    snap: LoopSnapshot
+    extras: dict[str, Any]
+    replies: list[Any]
+    full: bool
+    slow: bool
+
+
+class _Outbox:
+    """The publisher thread: encodes each job's state payload and sends it. Replies and the
+    decimated state go first (a command's answer never waits behind a backlog of loop-rate
+    states); loop-rate states go in order, and when more than `depth` wait the oldest are
+    dropped and counted."""
+
+    def __init__(self, send: Any, depth: int = 250) -> None:
+        self._send = send
+        self._depth = depth
+        self._urgent: deque[_Job] = deque()
+        self._bulk: deque[_Job] = deque()
+        self._cond = threading.Condition(threading.Lock())
+        self._stopped = False
+        self.dropped = 0
+        self._thread = threading.Thread(target=self._run, name="replica-outbox", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def offer(self, job: _Job) -> None:
+        with self._cond:
+            if job.replies or job.slow:
+                if job.full:  # its loop-rate copy keeps its place among the others
+                    self._bulk.append(_Job(job.snap, job.extras, [], True, False))
+                    job = _Job(job.snap, job.extras, job.replies, False, job.slow)
+                self._urgent.append(job)
+            else:
+                self._bulk.append(job)
+            while len(self._bulk) > self._depth:
+                self._bulk.popleft()
+                self.dropped += 1
+            self._cond.notify()
+
+    def stop(self) -> list[_Job]:
+        """Stop the thread; returns the jobs it did not send."""
+        with self._cond:
+            self._stopped = True
+            self._cond.notify()
+        if self._thread.is_alive():
+            self._thread.join(2.0)
+        with self._cond:
+            left = [*self._urgent, *self._bulk]
+            self._urgent, self._bulk = deque(), deque()
+        return left
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not (self._urgent or self._bulk) and not self._stopped:
+                    self._cond.wait()
+                if self._stopped:
+                    return
+                job = (self._urgent or self._bulk).popleft()
+            try:
+                self._send(job)
+            except Exception:  # the thread must outlive a bad payload or a closed session
+                log.exception("controller: sending a state failed")
+
+
 class ControllerNode:
     """Serves `loop` (a `sim.ControlLoop`, not started) on the keys of `config`."""
 
@@ -124,6 +198,7 @@ class ControllerNode:
         self._slow_pub: Any = None
         self.targets_rejected = 0
         self.estop_sent_s = math.nan  # time.time() when the last e-stop's zeros went out
+        self._outbox = _Outbox(self._send)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> ControllerNode:
@@ -142,6 +217,7 @@ class ControllerNode:
                     k.alive_server(), self._on_server_alive, history=True
                 ),
             ]
+            self._outbox.start()
             self.loop.add_listener(self._on_tick)
             self.loop.start()
             # Last: a server that sees the token may command at once.
@@ -157,11 +233,13 @@ class ControllerNode:
             self.loop.remove_listener(self._on_tick)
         with contextlib.suppress(Exception):
             self.loop.stop()
+        unsent = self._outbox.stop()
         close_session(self._session, self._declared)
         self._session = None
         with self._lock:
             pending, self._pending = self._pending, []
-        for _, query in pending:
+        queries = [q for _, q in pending] + [q for job in unsent for q in job.replies]
+        for query in queries:
             with contextlib.suppress(Exception):
                 query.drop()
 
@@ -180,15 +258,13 @@ class ControllerNode:
         if getattr(local, "boosted", False) or not self.loop.sched_fifo:
             return
         local.boosted = True
-        fifo = self.loop.config.sched_fifo_priority
-        with contextlib.suppress(OSError, AttributeError, TypeError):
-            os.sched_setscheduler(threading.get_native_id(), os.SCHED_FIFO, os.sched_param(fifo))
+        raise_thread_priority(self.loop.config.sched_fifo_priority, None)
 
     def _on_target(self, sample: Any) -> None:
         self._boost()
         try:
             seq, stamp, p, q = decode_target(bytes(sample.payload.to_bytes()))
-            self.loop.set_primary_target(p, q, seq=seq, stamp_s=stamp)
+            self.loop.set_primary_target(p, q, seq=seq, stamp_s=stamp, cooperative=False)
         except SimError:
             # The server checks targets before sending; count what still fails here.
             self.targets_rejected += 1
@@ -321,48 +397,65 @@ class ControllerNode:
         slow = now >= self._next_slow
         if not (replies or full or slow):
             return
-        payload = json.dumps(self.state(snap, refresh=slow or bool(replies)))
-        for query in replies:
+        if slow:
+            self._next_slow = max(self._next_slow + self._slow_period, now)
+        extras = self._extras(refresh=slow or bool(replies))
+        self._outbox.offer(_Job(snap, extras, replies, full, slow))
+
+    def _send(self, job: _Job) -> None:
+        # The publisher thread: encoding is most of the cost (~0.1 ms for four arms).
+        payload = _encode(job.snap, job.extras)
+        for query in job.replies:
             self._reply(query, None, payload)
         with contextlib.suppress(Exception):
-            if full:
+            if job.full:
                 self._state_pub.put(payload)
-            if slow:
-                self._next_slow = max(self._next_slow + self._slow_period, now)
+            if job.slow:
                 self._slow_pub.put(payload)
 
     def state(self, snap: LoopSnapshot | None = None, refresh: bool = True) -> dict[str, Any]:
         """The state payload: the snapshot plus who sent it and the latencies."""
         snap = self.loop.snapshot() if snap is None else snap
-        d = snapshot_to_dict(snap)
+        return orjson.loads(_encode(snap, self._extras(refresh)))
+
+    def _extras(self, refresh: bool) -> dict[str, Any]:
+        """What the payload adds to the snapshot, taken on the loop's thread (cheap)."""
         lat = self._latency.summary(refresh)
-        for r in d["robots"].values():  # type: ignore[union-attr]
-            r["target_seq"] = lat["target_seq"]
-            r["target_age_ms"] = lat["target_age_ms"]
-            r["arrival_to_command_ms"] = lat["arrival_to_command_ms"]
-        d.update(
-            ok=True,
-            controller=self.id,
-            arms=list(self.loop.arm_names),
-            latency=lat,
-            targets_rejected=self.targets_rejected,
-            estop_sent_s=None if math.isnan(self.estop_sent_s) else self.estop_sent_s,
-            sched_fifo=self.loop.sched_fifo,
-            priority_raised=self.loop.priority_raised,
-            wall_s=time.time(),
-        )
-        return d
+        return {
+            "ok": True,
+            "controller": self.id,
+            "arms": list(self.loop.arm_names),
+            "latency": lat,
+            "targets_rejected": self.targets_rejected,
+            "states_dropped": self._outbox.dropped,
+            "estop_sent_s": None if math.isnan(self.estop_sent_s) else self.estop_sent_s,
+            "sched_fifo": self.loop.sched_fifo,
+            "priority_raised": self.loop.priority_raised,
+            "wall_s": time.time(),
+        }
 
     def _trip(self, detail: str) -> None:
         self._silent_tripped = True
         self.loop.report_fault(Fault.SERVER_SILENT, detail)
 
-    def _reply(self, query: Any, msg: dict[str, Any] | None, payload: str | None = None) -> None:
+    def _reply(self, query: Any, msg: dict[str, Any] | None, payload: bytes | None = None) -> None:
         # The reply names this controller's own key (the query's may be a wildcard).
         with contextlib.suppress(Exception):
-            query.reply(self._command_key, payload if payload is not None else json.dumps(msg))
+            query.reply(self._command_key, payload if payload is not None else orjson.dumps(msg))
         with contextlib.suppress(Exception):
             query.drop()
+
+
+def _encode(snap: LoopSnapshot, extras: dict[str, Any]) -> bytes:
+    d = snapshot_to_dict(snap)
+    lat = extras["latency"]
+    for r in d["robots"].values():  # type: ignore[union-attr]
+        r["target_seq"] = lat["target_seq"]
+        r["target_age_ms"] = lat["target_age_ms"]
+        r["arrival_to_command_ms"] = lat["arrival_to_command_ms"]
+    d.update(extras)
+    # orjson: ~10x json's speed on these float-heavy payloads; NaN goes out as null.
+    return orjson.dumps(d, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
 def _matching(publisher: Any) -> bool:

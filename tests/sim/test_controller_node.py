@@ -1,0 +1,206 @@
+"""`ControllerNode` in this process: a real loop on the twin, real Zenoh sessions on
+loopback, a `ControllerClient` driving it (the process tests drive `replica controller`)."""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from server.runtime import free_port
+from sim import ControlLoop, LoopConfig, MujocoBackend
+from sim.config import DOWN_WXYZ, HOME_TCP_M
+from sim.controller.client import ClientConfig, ControllerClient
+from sim.controller.node import ControllerNode, NodeConfig, _Job, _Outbox
+from sim.zenoh_session import ZenohConfig
+
+
+def job(seq, replies=(), slow=False):
+    return _Job(seq, {}, list(replies), full=True, slow=slow)
+
+
+def test_the_outbox_sends_answers_first_and_drops_only_the_oldest_loop_rate_states():
+    gate, sent = threading.Event(), []
+
+    def send(j):
+        gate.wait(5.0)
+        sent.append((j.snap, bool(j.replies), j.slow, j.full))
+
+    box = _Outbox(send, depth=10)
+    box.start()
+    try:
+        box.offer(job(0))  # taken by the thread, which then waits at the gate
+        deadline = time.monotonic() + 5.0
+        while box._bulk and time.monotonic() < deadline:
+            time.sleep(0.001)
+        for seq in range(1, 21):
+            box.offer(job(seq))
+        box.offer(job(21, replies=["query"]))
+        box.offer(job(22, slow=True))
+        assert box.dropped == 12  # 22 loop-rate states waiting, depth 10: the 12 oldest
+        gate.set()
+        deadline = time.monotonic() + 5.0
+        while len(sent) < 13 and time.monotonic() < deadline:
+            time.sleep(0.001)
+    finally:
+        gate.set()
+        left = box.stop()
+    assert left == []
+    # The answer and the decimated state first (without their loop-rate copies), then the
+    # 10 newest loop-rate states in order, the copies of 21 and 22 among them.
+    assert sent[0] == (0, False, False, True)
+    assert sent[1] == (21, True, False, False) and sent[2] == (22, False, True, False)
+    assert [s[0] for s in sent[3:]] == list(range(13, 23))
+    assert all(s[3] and not s[1] and not s[2] for s in sent[3:])
+
+
+@pytest.fixture
+def node_and_client(cell, paper_model, paper_ik_model):
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    backend = MujocoBackend(cell, paper_model)
+    loop = ControlLoop(cell, backend, LoopConfig(), ik_model=paper_ik_model)
+    client = ControllerClient(cell, ClientConfig(zenoh=ZenohConfig(mode="router", listen=(ep,))))
+    client.start()
+    # Not judged here: a heartbeat gap of a loaded test process.
+    config = NodeConfig(zenoh=ZenohConfig(mode="client", connect=(ep,)), server_timeout_s=5.0)
+    node = ControllerNode(loop, config)
+    node.start()
+    try:
+        deadline = time.monotonic() + 10.0
+        while not client.snapshot().robots and time.monotonic() < deadline:
+            time.sleep(0.01)
+        yield node, client
+    finally:
+        node.stop()
+        client.close()
+        backend.close()
+
+
+def test_every_tick_reaches_a_listener_and_every_lost_one_is_counted(node_and_client):
+    node, client = node_and_client
+    got = []
+    client.add_listener(got.append)
+    client.set_primary_target(np.array(HOME_TCP_M), np.array(DOWN_WXYZ))
+    client.engage()
+    deadline = time.monotonic() + 20.0
+    while len(got) < 500 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    client.remove_listener(got.append)
+    state = node.state()
+    assert len(got) >= 500, len(got)
+    seqs = [s.seq for s in got]
+    assert seqs == sorted(seqs)
+    gaps = sum(b - a - 1 for a, b in itertools.pairwise(seqs))
+    # A busy machine may make the publisher drop some; the counter then says how many.
+    assert gaps <= state["states_dropped"], (gaps, state["states_dropped"])
+    assert state["ok"] is True and state["controller"] == "c0"
+    assert got[-1].engaged and got[-1].target_seq >= 1
+
+
+def test_a_silent_server_stops_the_arms_even_while_its_token_stays(
+    cell, paper_model, paper_ik_model
+):
+    """Heartbeats stop while the server's liveliness token stays (a hung server): the node
+    faults SERVER_SILENT, disengaged, after server_timeout_s (1 s here: a loaded test process
+    may starve a 0.2 s one); targets keep coming meanwhile."""
+    import zenoh
+
+    from sim.controller.keys import Keys, encode_target
+    from sim.zenoh_session import open_session
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    backend = MujocoBackend(cell, paper_model)
+    # The target watchdog well after the server timeout: a starved stream must not trip first.
+    loop = ControlLoop(cell, backend, LoopConfig(watchdog_timeout_s=3.0), ik_model=paper_ik_model)
+    config = NodeConfig(zenoh=ZenohConfig(mode="router", listen=(ep,)), server_timeout_s=1.0)
+    node = ControllerNode(loop, config)
+    node.start()
+    raw = open_session(ZenohConfig(mode="client", connect=(ep,)))
+    keys = Keys("paper")
+    beating, streaming = threading.Event(), threading.Event()
+    beating.set()
+    streaming.set()
+
+    def server() -> None:
+        pub = raw.declare_publisher(keys.target, congestion_control=zenoh.CongestionControl.DROP)
+        n = 0
+        while streaming.is_set():
+            n += 1
+            pub.put(encode_target(n, time.time(), np.array(HOME_TCP_M), np.array(DOWN_WXYZ)))
+            if beating.is_set():
+                raw.put(keys.heartbeat, b"")
+            time.sleep(0.02)
+
+    token = raw.liveliness().declare_token(keys.alive_server("hung"))
+    thread = threading.Thread(target=server, daemon=True)
+    thread.start()
+    try:
+        time.sleep(0.5)
+        replies = list(raw.get(keys.command("c0"), payload='{"op": "engage"}', timeout=5.0))
+        assert replies and replies[0].ok is not None
+        deadline = time.monotonic() + 5.0
+        while not loop.snapshot().engaged and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert loop.snapshot().engaged, loop.snapshot().fault
+        time.sleep(0.5)  # heartbeats keep it engaged
+        assert loop.snapshot().engaged and loop.snapshot().fault is None, loop.snapshot().fault
+        beating.clear()
+        t0 = time.monotonic()
+        while loop.snapshot().fault is None and time.monotonic() - t0 < 5.0:
+            time.sleep(0.005)
+        snap = loop.snapshot()
+        assert snap.fault_code == "SERVER_SILENT" and "no heartbeat" in snap.fault, snap.fault
+        assert not snap.engaged
+        # Not before the timeout: the last heartbeat went out up to one 20 ms beat before t0.
+        assert time.monotonic() - t0 >= 1.0 - 0.025
+    finally:
+        streaming.clear()
+        thread.join(2.0)
+        token.undeclare()
+        raw.close()
+        node.stop()
+        backend.close()
+
+
+def test_two_controllers_reach_a_listener_as_one_cell_at_the_primarys_rate(
+    cell, paper_model, paper_ik_model
+):
+    """The arms split over two controllers (each its own twin): a listener gets one frame
+    per tick of the primary's controller, carrying both arms, its seq contiguous."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    made = []
+    client = ControllerClient(cell, ClientConfig(zenoh=ZenohConfig(mode="router", listen=(ep,))))
+    client.start()
+    try:
+        for cid, arm in (("c0", "left_arm"), ("c1", "right_arm")):
+            backend = MujocoBackend(cell, paper_model)
+            loop = ControlLoop(cell, backend, LoopConfig(), ik_model=paper_ik_model, arms=(arm,))
+            zc = ZenohConfig(mode="client", connect=(ep,))
+            node = ControllerNode(
+                loop, NodeConfig(zenoh=zc, controller_id=cid, server_timeout_s=5.0)
+            )
+            made.append((node.start(), backend))
+        deadline = time.monotonic() + 20.0
+        while len(client.snapshot().robots) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        got = []
+        client.add_listener(got.append)
+        deadline = time.monotonic() + 20.0
+        while len(got) < 300 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        client.remove_listener(got.append)
+        primary_state = made[0][0].state()
+    finally:
+        for node, backend in made:
+            node.stop()
+            backend.close()
+        client.close()
+    assert len(got) >= 300
+    assert all(set(s.robots) == {"left_arm", "right_arm"} for s in got[1:]), got[1].robots
+    seqs = [s.seq for s in got]
+    gaps = sum(b - a - 1 for a, b in itertools.pairwise(seqs))
+    assert all(b > a for a, b in itertools.pairwise(seqs))
+    assert gaps <= primary_state["states_dropped"], gaps
