@@ -159,7 +159,7 @@ def _served(args: argparse.Namespace) -> tuple[list[dict[str, Any]], Path, str, 
 
         def writer_cpu_s() -> float:
             total = 0.0
-            for kid in psutil.Process(srv.proc.pid).children(recursive=True):
+            for kid in psutil.Process(srv.child.proc.pid).children(recursive=True):
                 with contextlib.suppress(psutil.Error):
                     if "writer_proc" in " ".join(kid.cmdline()):
                         t = kid.cpu_times()

@@ -199,7 +199,10 @@ def test_two_controllers_reach_a_listener_as_one_cell_at_the_primarys_rate(
             backend.close()
         client.close()
     assert len(got) >= 300
-    assert all(set(s.robots) == {"left_arm", "right_arm"} for s in got[1:]), got[1].robots
+    # From the first frame after the other controller's first loop-rate state: both arms.
+    both = [i for i, s in enumerate(got) if set(s.robots) == {"left_arm", "right_arm"}]
+    assert both and both == list(range(both[0], len(got))), (both[:3], len(got))
+    assert len(got) - both[0] >= 200
     seqs = [s.seq for s in got]
     assert all(b > a for a, b in itertools.pairwise(seqs))
     assert primary_state["controller"] == "c0"
