@@ -1,7 +1,8 @@
 # replica: teleoperation server, production image.
 #
 #   docker build -f docker/Dockerfile -t replica .          (from the repository root)
-#   docker run -e REPLICA_API_TOKEN=... -p 8000:8000 -p 8080:8080 -v replica-data:/data replica
+#   docker run -e REPLICA_API_TOKEN=... -p 8000:8000 -v replica-data:/data replica
+#   (the UI is at /ui/ on 8000; Viser's own port stays on the container's loopback)
 #
 # BASE must provide `python3` (>= 3.11, with the venv module) and apt-get (Debian/Ubuntu).
 # Every stage uses the same BASE so the virtualenv's interpreter link stays valid.
@@ -68,7 +69,7 @@ ENV PATH=/opt/replica/bin:$PATH \
 USER replica
 WORKDIR /home/replica
 VOLUME ["/data"]
-EXPOSE 8000 8080
+EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \
     CMD ["/usr/local/bin/replica-healthcheck"]
 ENTRYPOINT ["/usr/local/bin/replica-entrypoint"]

@@ -10,8 +10,8 @@
 #
 # Variables (shell or docker/.env): REPLICA_API_TOKEN (required), CELL_NAMESPACE (the bridge's
 # ROS namespace, empty by default), ROS_DOMAIN_ID (0), ROS_DISTRO (jazzy; humble for a Humble
-# robot PC), ZENOH_VERSION (the router and bridge image tag), UI_BIND (127.0.0.1: the operator
-# UI has no login), ZENOH_BIND (127.0.0.1).
+# robot PC), ZENOH_VERSION (the router and bridge image tag), ZENOH_BIND (127.0.0.1). The operator UI
+# is at /ui/ on the REST port, behind a login; Viser's own port is not published.
 name: replica
 
 x-replica-image: &replica-image
@@ -32,8 +32,7 @@ services:
       REPLICA_ZENOH__CONNECT: '["tcp/zenoh-router:7447"]'
       REPLICA_ZENOH__NAMESPACE_PREFIX: ${CELL_NAMESPACE:-}
     ports:
-      - "8000:8000"                      # REST API (bearer token)
-      - "${UI_BIND:-127.0.0.1}:8080:8080"  # operator UI (no login: loopback unless told)
+      - "8000:8000"  # REST API, stream and the UI at /ui/ (login); Viser stays on loopback
     volumes:
       - replica-data:/data
     depends_on:

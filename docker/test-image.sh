@@ -199,7 +199,7 @@ want = {
 }
 for key, value in want.items():
     assert c.get(key) == value, f"{key} is {c.get(key)!r}, expected {value!r}"
-assert set(c["ExposedPorts"]) == {"8000/tcp", "8080/tcp"}, c["ExposedPorts"]
+assert set(c["ExposedPorts"]) == {"8000/tcp"}, c["ExposedPorts"]
 assert set(c["Volumes"]) == {"/data"}, c["Volumes"]
 assert c["Healthcheck"]["Test"] == ["CMD", "/usr/local/bin/replica-healthcheck"], c["Healthcheck"]
 env = dict(e.split("=", 1) for e in c["Env"])

@@ -192,8 +192,11 @@ def test_ports_volume_and_env_agree_with_settings(
     env = runtime_env(runtime)
     exposed = {int(p.split("/")[0]) for p in last(runtime, "EXPOSE").split()}
     fields = Settings.model_fields
-    assert exposed == {fields["port"].default, fields["ui_port"].default}
-    assert {int(env["REPLICA_PORT"]), int(env["REPLICA_UI_PORT"])} == exposed
+    # Only the REST port: the UI is served at /ui/ there, behind the login; Viser's own port
+    # binds to the container's loopback and must not be exposed.
+    assert exposed == {fields["port"].default} == {int(env["REPLICA_PORT"])}
+    assert int(env["REPLICA_UI_PORT"]) == fields["ui_port"].default
+    assert int(env["REPLICA_UI_PORT"]) not in exposed
     assert json.loads(last(runtime, "VOLUME")) == [env["REPLICA_DATA_DIR"]] == ["/data"]
     replica_env = {k: v for k, v in env.items() if k.startswith("REPLICA_")}
     assert all(settings_path_exists(k) for k in replica_env), replica_env
@@ -324,7 +327,8 @@ def test_readme_and_docs_agree_with_the_image() -> None:
     assert "docs/docker.md" in section and "docker/Dockerfile" in section
     docs = (REPO / "docs" / "docker.md").read_text()
     for text in (section, docs):
-        assert "8000" in text and "8080" in text and "/data" in text
+        assert "8000" in text and "/data" in text
+        assert "8080:8080" not in text, "Viser's port is not published (the UI is at /ui/)"
         assert "REPLICA_API_TOKEN" in text
     assert "docker/test-image.sh" in docs and "docker/compose.yaml" in docs
     for name in set(re.findall(r"\bREPLICA_[A-Z0-9_]*[A-Z0-9]", section + docs)):
