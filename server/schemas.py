@@ -1,7 +1,9 @@
 """Request and response bodies of the REST API (field names are a contract; see docs/api.md).
 
 Shapes are checked here (lengths, finiteness); meaning (unit quaternions, names, the box) in
-the services, which the UI calls too.
+the services, which the UI calls too. What JSON Schema cannot state is declared in the schema
+as an `x-replica-*` extension (docs/api.md, "Rules JSON Schema cannot state"), so a client
+reading /openapi.json knows every rule the server applies to a body.
 """
 
 from __future__ import annotations
@@ -14,6 +16,17 @@ from mapping import METHODS
 from server.records import Keypoint, MapRecord, Pose, RobotState, TeleopState, Workspace
 from server.validation import MAX_ABS_POSITION_M, NAME_PATTERN, QUAT_NORM_TOLERANCE
 
+# Rules beyond JSON Schema, as OpenAPI extension keywords (their values are the parameters).
+UNIT_NORM = "x-replica-unit-norm"  # on [w, x, y, z]: |norm - 1| <= value
+RIGID = "x-replica-rigid"  # on a 4x4: rotation block R with |R^T R - I| <= value, det R > 0
+PRINCIPAL_POINT = "x-replica-principal-point"  # on a camera: 0 < cx < width, 0 < cy < height
+DISTINCT = "x-replica-distinct"  # on an object: these properties differ
+OPTIONS_OF = "x-replica-options-of"  # on options: the named method's keyword options only
+EQUALS_PATH = "x-replica-equals-path"  # on a body property: equals this path parameter
+SAME_PRESENCE = "x-replica-same-presence"  # on an array of objects: each property in all or none
+IN_BOX = "x-replica-in-box"  # on a position: inside that role's arm box (GET /api/v1/cell)
+RIGID_ATOL = 1e-4  # as sim.capture.validate_rigid
+
 Coord = Annotated[float, Field(allow_inf_nan=False, ge=-MAX_ABS_POSITION_M, le=MAX_ABS_POSITION_M)]
 # A unit quaternion's components lie in [-1, 1] (plus the norm tolerance the services allow).
 Component = Annotated[
@@ -22,7 +35,15 @@ Component = Annotated[
 ]
 Finite = Annotated[float, Field(allow_inf_nan=False, ge=-1e6, le=1e6)]
 Position = Annotated[list[Coord], Field(min_length=3, max_length=3, examples=[[0.5, 0.2, 1.2]])]
-Wxyz = Annotated[list[Component], Field(min_length=4, max_length=4, examples=[[1.0, 0, 0, 0]])]
+Wxyz = Annotated[
+    list[Component],
+    Field(
+        min_length=4,
+        max_length=4,
+        examples=[[1.0, 0, 0, 0]],
+        json_schema_extra={UNIT_NORM: QUAT_NORM_TOLERANCE},
+    ),
+]
 Vector3 = Annotated[list[Finite], Field(min_length=3, max_length=3, examples=[[0.1, 0, 0]])]
 Name = Annotated[str, Field(pattern=NAME_PATTERN, examples=["left"])]
 
@@ -30,7 +51,8 @@ Name = Annotated[str, Field(pattern=NAME_PATTERN, examples=["left"])]
 # What it cannot say (a rotation's orthonormality, a quaternion's unit norm, a principal point
 # inside the image) the services check and refuse with 422 naming the field.
 Num = Annotated[float, Field(allow_inf_nan=False, ge=-1e6, le=1e6)]
-Pixels = Annotated[float, Field(allow_inf_nan=False, ge=0, le=20000)]
+# The principal point lies strictly inside the image (its upper bound is the x- extension).
+Pixels = Annotated[float, Field(allow_inf_nan=False, gt=0, lt=20000)]
 Focal = Annotated[float, Field(allow_inf_nan=False, gt=0, le=1e6)]
 Zero = Literal[0]
 One = Literal[1]
@@ -53,14 +75,15 @@ Distortion = (
 )
 
 
-def documented_as(shape: Any) -> Any:
-    """Accept any JSON list but document `shape`: the service's own check then names the
-    problem in words ("3x3", "focal lengths", "principal point") a union error cannot."""
-    return WithJsonSchema(TypeAdapter(shape).json_schema())
+def documented_as(shape: Any, **extensions: Any) -> Any:
+    """Accept any JSON list but document `shape` (and `x-replica-*` extensions): the
+    service's own check then names the problem in words ("3x3", "focal lengths", "principal
+    point") a union error cannot."""
+    return WithJsonSchema({**TypeAdapter(shape).json_schema(), **extensions})
 
 
 IntrinsicsIn = Annotated[list[Any], documented_as(Intrinsics)]
-RigidIn = Annotated[list[Any], documented_as(Rigid)]
+RigidIn = Annotated[list[Any], documented_as(Rigid, **{RIGID: RIGID_ATOL})]
 DistortionIn = Annotated[list[Any], documented_as(Distortion)]
 
 # AprilTag 36h11 ids 0..586, written as JSON object keys.
@@ -178,7 +201,8 @@ class MapIn(BaseModel):
         json_schema_extra={
             "examples": [
                 {"primary": "left", "follower": "right", "method": "tadiff", "options": {}}
-            ]
+            ],
+            DISTINCT: ["primary", "follower"],
         },
     )
     primary: Name = Field(description="Workspace of the primary robot (the map's source).")
@@ -189,7 +213,11 @@ class MapIn(BaseModel):
     ] = Field(
         None, max_length=32, description="Fitting method; the server's default_method if null."
     )
-    options: dict[str, Any] = Field(default_factory=dict, description="Method options.")
+    options: dict[str, Any] = Field(
+        default_factory=dict,
+        description="Keyword options of the method's fit (docs/api.md); others are refused.",
+        json_schema_extra={OPTIONS_OF: "method"},
+    )
 
 
 class MapOut(BaseModel):
@@ -254,7 +282,12 @@ class EvaluateBatch(BaseModel):
         strict=True,
         json_schema_extra={"examples": [{"poses": [{"position": [0.6, 0.3, 1.1]}]}]},
     )
-    poses: list[PoseIn] = Field(min_length=1, max_length=10_000)
+    poses: list[PoseIn] = Field(
+        min_length=1,
+        max_length=10_000,
+        json_schema_extra={SAME_PRESENCE: ["wxyz", "velocity"]},
+        description="wxyz and velocity: given (not null) for every pose or for none.",
+    )
     jacobian: bool = False
 
 
@@ -276,7 +309,11 @@ class TargetIn(BaseModel):
         strict=True,
         json_schema_extra={"examples": [{"position": [0.6, 0.3, 1.1], "wxyz": [1, 0, 0, 0]}]},
     )
-    position: Position
+    position: Position = Field(
+        description="[m], primary workspace frame: inside the primary arm's box (GET "
+        "/api/v1/cell, `box.lo` .. `box.hi`, bounds included) and within its reach.",
+        json_schema_extra={IN_BOX: "primary"},
+    )
     wxyz: Wxyz | None = None
 
 

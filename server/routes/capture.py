@@ -16,12 +16,21 @@ import threading
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, File, Form, Path, Query, Response, UploadFile
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, WithJsonSchema
 
 from server import camera_store as cs
 from server.errors import InvalidInputError, NotFoundError
+from server.routes.cameras import check_camera_bounds
 from server.routes.deps import ADMIN, AUTH, errors, services
-from server.schemas import TAG_ID_PATTERN, Name, documented_as
+from server.schemas import (
+    PRINCIPAL_POINT,
+    TAG_ID_PATTERN,
+    DistortionIn,
+    IntrinsicsIn,
+    Name,
+    RigidIn,
+    documented_as,
+)
 from server.services import Services
 from server.validation import NAME_PATTERN
 from sim.capture import (
@@ -59,6 +68,7 @@ class TagMapIn(BaseModel):
 
     model_config = ConfigDict(
         extra="forbid",
+        strict=True,
         json_schema_extra={
             "examples": [
                 {
@@ -96,6 +106,49 @@ class TagMapOut(BaseModel):
             tag_size_m=tm.tag_size_m,
             offset_m=tm.offset_m.tolist(),
         )
+
+
+class CameraParamsIn(BaseModel):
+    """A capture's inline camera (the `camera_params` part, JSON): as a stored camera, less
+    name and workspace; width and height default to the image's size."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        strict=True,
+        json_schema_extra={PRINCIPAL_POINT: {"K": "K", "width": "width", "height": "height"}},
+    )
+    K: IntrinsicsIn
+    dist: DistortionIn = Field(default_factory=list)
+    width: int | None = Field(None, gt=0, le=20000, description="Image width [px].")
+    height: int | None = Field(None, gt=0, le=20000, description="Image height [px].")
+    T_workspace_camera: RigidIn
+
+
+def _form(schema: dict[str, Any], **extra: Any) -> Any:
+    """A form part documented as what the server reads: a multipart form has no null, so an
+    absent part is the only "none"."""
+    return WithJsonSchema({**schema, **extra})
+
+
+_NAME_LIST = {
+    "type": "array",
+    "items": TypeAdapter(Name).json_schema(),
+    "minItems": 1,
+    "maxItems": MAX_FRAMES,
+}
+# JSON parts: the part's text is a JSON document of this schema (declared by `encoding`).
+CAPTURE_OPENAPI = {
+    "requestBody": {
+        "content": {
+            "multipart/form-data": {
+                "encoding": {
+                    "camera_params": {"contentType": "application/json"},
+                    "tag_map": {"contentType": "application/json"},
+                }
+            }
+        }
+    }
+}
 
 
 def _tag_map(tags: Any, size: Any, offset: Any) -> TagMap:
@@ -196,7 +249,7 @@ def _inline_camera(raw: str, width: int, height: int) -> CameraModel:
             field="camera_params.T_workspace_camera",
         )
     try:
-        return CameraModel.create(
+        cam = CameraModel.create(
             "upload",
             d["K"],
             d.get("dist", []),
@@ -209,6 +262,8 @@ def _inline_camera(raw: str, width: int, height: int) -> CameraModel:
             str(exc).replace("camera.", "camera_params.", 1),
             field=(exc.field or "camera").replace("camera", "camera_params", 1),
         ) from None
+    check_camera_bounds(cam, "camera_params.")
+    return cam
 
 
 def _images(image: list[UploadFile] | None, stream: str | None, n_frames: int) -> list[Any]:
@@ -279,17 +334,26 @@ def _twin_frames(
     operation_id="capture_keypoints",
     dependencies=ADMIN,
     responses=errors(404, 422),
-    openapi_extra={"description": __doc__},
+    openapi_extra={"description": __doc__, **CAPTURE_OPENAPI},
 )
 def capture(
     name: WsName,
     svc: Svc,
     image: Annotated[
         list[UploadFile] | None,
+        _form(
+            {
+                "type": "array",
+                "items": {"type": "string", "format": "binary"},
+                "minItems": 1,
+                "maxItems": MAX_FRAMES,
+            }
+        ),
         File(description="One or more images (PNG, JPEG, ...): frames fused into one capture."),
     ] = None,
     camera: Annotated[
         list[str] | None,
+        _form(_NAME_LIST),
         Form(
             description="Stored camera name: one for every image, or one per image in order "
             "(frames from several cameras are fused into one capture)."
@@ -297,20 +361,26 @@ def capture(
     ] = None,
     camera_params: Annotated[
         str | None,
+        _form(TypeAdapter(CameraParamsIn).json_schema()),
         Form(
             description='JSON {"K": 3x3, "dist": [...], "T_workspace_camera": 4x4, '
             '"width", "height"} (width/height default to the image size).'
         ),
     ] = None,
     tag_map: Annotated[
-        str | None, Form(description="JSON tag map for this capture only (as PUT .../tags).")
+        str | None,
+        _form(TypeAdapter(TagMapIn).json_schema()),
+        Form(description="JSON tag map for this capture only (as PUT .../tags)."),
     ] = None,
     stream: Annotated[
-        str | None, Form(description="Camera device index or stream URL instead of images.")
+        str | None,
+        _form({"type": "string", "minLength": 1, "maxLength": 2048}),
+        Form(description="Camera device index or stream URL instead of images."),
     ] = None,
     n_frames: Annotated[int, Form(ge=1, le=MAX_FRAMES, description="Frames from a stream.")] = 5,
     twin_camera: Annotated[
         list[str] | None,
+        _form({"type": "array", "items": {"type": "string", "minLength": 1}, "minItems": 1}),
         Form(
             description="Instead of images: render these cameras of the MuJoCo twin (e.g. "
             "`left_arm/overhead`), arms where the loop has them; the tag map "
@@ -334,14 +404,14 @@ def capture(
         )
     if tag_map is not None:
         d = _json_form(tag_map, "tag_map")
+        if not isinstance(d, dict):
+            raise InvalidInputError("tag_map: must be a JSON object", field="tag_map")
         try:
             body = TagMapIn.model_validate(d)
         except ValidationError as exc:
             first = exc.errors()[0]
-            loc = ".".join(str(p) for p in first["loc"])
-            raise InvalidInputError(
-                f"tag_map.{loc}: {first['msg']}", field=f"tag_map.{loc}"
-            ) from None
+            where = ".".join(["tag_map", *(str(p) for p in first["loc"])])
+            raise InvalidInputError(f"{where}: {first['msg']}", field=where) from None
         tm = _tag_map(body.tags, body.tag_size_m, body.offset_m)
     elif twin_camera:
         tm = None  # the twin's own tags, below

@@ -11,6 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from server.errors import ConflictError
 from server.recording import Recording, RecordingService
 from server.routes.deps import AUTH, OPERATOR, errors, services
+from server.schemas import Name
 from server.services import Services
 
 router = APIRouter(prefix="/recordings", tags=["recordings"], dependencies=AUTH)
@@ -21,9 +22,14 @@ Id = Annotated[int, Path(ge=1, le=2**63 - 1, description="Recording id.")]
 class StartIn(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True)
 
-    name: str = Field(description="Episode name (letters, digits, `_.-`, at most 64).")
+    name: Name = Field(description="Episode name (letters, digits, `_.-`, at most 64).")
     task: str = Field("", max_length=1000, description="What the operator demonstrates.")
-    robots: list[str] | None = Field(None, description="Arms to record (default: all).")
+    robots: list[Name] | None = Field(
+        None,
+        min_length=1,
+        json_schema_extra={"uniqueItems": True},
+        description="Arms of the cell to record, each once (default: all).",
+    )
 
 
 class RecordingOut(BaseModel):
@@ -80,9 +86,11 @@ def _service(svc: Services) -> RecordingService:
     status_code=201,
     responses=errors(404, 409, 422),
 )
-def start(body: StartIn, svc: Svc) -> RecordingOut:
+def start(body: StartIn, svc: Svc, response: Response) -> RecordingOut:
     """Start an episode: every tick of the loop, for the named arms, into one MCAP file."""
-    return RecordingOut.of(_service(svc).start(body.name, body.task, body.robots))
+    rec = _service(svc).start(body.name, body.task, body.robots)
+    response.headers["Location"] = f"/api/v1/recordings/{rec.id}"
+    return RecordingOut.of(rec)
 
 
 @router.get("", operation_id="list_recordings", responses=errors())

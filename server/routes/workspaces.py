@@ -10,6 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from server.errors import InvalidInputError
 from server.routes.deps import ADMIN, AUTH, errors, services
 from server.schemas import (
+    EQUALS_PATH,
     KeypointIn,
     Name,
     NamedKeypointIn,
@@ -40,7 +41,11 @@ class WorkspaceReplaceIn(BaseModel):
             ]
         },
     )
-    name: Name | None = Field(None, description="If given, must equal the path's name.")
+    name: Name | None = Field(
+        None,
+        description="If given, must equal the path's name.",
+        json_schema_extra={EQUALS_PATH: "name"},
+    )
     robot: Name
     frame: Name = "world"
     keypoints: list[NamedKeypointIn] = Field(default_factory=list, max_length=1000)
@@ -62,8 +67,9 @@ def list_workspaces(svc: Svc) -> WorkspaceList:
     dependencies=ADMIN,
     responses=errors(409, 422),
 )
-def create_workspace(body: WorkspaceIn, svc: Svc) -> WorkspaceOut:
+def create_workspace(body: WorkspaceIn, svc: Svc, response: Response) -> WorkspaceOut:
     ws = svc.workspaces.create(body.name, body.robot, body.frame, _dump(body.keypoints))
+    response.headers["Location"] = f"/api/v1/workspaces/{ws.name}"
     return WorkspaceOut.of(ws)
 
 
