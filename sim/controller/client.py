@@ -28,11 +28,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import orjson
 
-from sim.config import CellConfig
+from sim.config import DEFAULT_BOX_HI_M, DEFAULT_BOX_LO_M, CellConfig
 from sim.controller.keys import Keys, close_session, encode_target
 from sim.errors import AdmissionError, SimError, TargetError
 from sim.faults import Fault
+from sim.loop_config import LoopConfig
 from sim.safety import SHOULDER_HEIGHT_M, Workspace, check_pose
 from sim.snapshot import LoopSnapshot, RobotSnapshot, snapshot_from_dict
 from sim.zenoh_session import ZenohConfig, open_session
@@ -59,9 +61,9 @@ class ClientConfig:
     heartbeat_period_s: float = 0.05
     lost_timeout_s: float = 0.15
     command_timeout_s: float = 1.0
-    workspace_lo_m: tuple[float, float, float] = (0.2, -0.2, 0.85)
-    workspace_hi_m: tuple[float, float, float] = (1.0, 0.8, 1.45)
-    reach_m: float = 0.85
+    workspace_lo_m: tuple[float, float, float] = DEFAULT_BOX_LO_M
+    workspace_hi_m: tuple[float, float, float] = DEFAULT_BOX_HI_M
+    reach_m: float = LoopConfig.reach_m
 
 
 class _Remote:
@@ -266,7 +268,7 @@ class ControllerClient:
 
     def _on_fast_state(self, sample: Any) -> None:
         try:
-            snap = snapshot_from_dict(json.loads(bytes(sample.payload.to_bytes())))
+            snap = snapshot_from_dict(orjson.loads(sample.payload.to_bytes()))
         except (ValueError, KeyError, TypeError):
             return
         with self._lock:
@@ -299,7 +301,7 @@ class ControllerClient:
             if ok is None:
                 continue
             try:
-                msg = json.loads(bytes(ok.payload.to_bytes()))
+                msg = orjson.loads(ok.payload.to_bytes())
             except ValueError:
                 continue
             cid = self.keys.controller_of(str(ok.key_expr)) or "?"
@@ -390,7 +392,7 @@ class ControllerClient:
         if cid is None:
             return
         with contextlib.suppress(ValueError, KeyError, TypeError):
-            self._store(cid, json.loads(bytes(sample.payload.to_bytes())))
+            self._store(cid, orjson.loads(sample.payload.to_bytes()))
 
     def _store(self, cid: str, msg: Mapping[str, Any]) -> None:
         snap = snapshot_from_dict(msg)
