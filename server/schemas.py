@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, WithJsonSchema
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, TypeAdapter, WithJsonSchema
 
 from mapping import METHODS
 from server.records import Keypoint, MapRecord, Pose, RobotState, TeleopState, Workspace
@@ -84,7 +84,18 @@ def documented_as(shape: Any, **extensions: Any) -> Any:
 
 IntrinsicsIn = Annotated[list[Any], documented_as(Intrinsics)]
 RigidIn = Annotated[list[Any], documented_as(Rigid, **{RIGID: RIGID_ATOL})]
-DistortionIn = Annotated[list[Any], documented_as(Distortion)]
+DistortionIn = Annotated[list[Num], documented_as(Distortion)]
+
+
+def _whole(value: Any) -> Any:
+    # JSON Schema's integer is any whole number (1280.0 too); strict pydantic takes only 1280.
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    return value
+
+
+# An integer as JSON Schema means it (strings and booleans still refused).
+WholeInt = Annotated[int, BeforeValidator(_whole)]
 
 # AprilTag 36h11 ids 0..586, written as JSON object keys.
 TAG_ID_PATTERN = r"^(?:[0-9]|[1-9][0-9]|[1-4][0-9]{2}|5[0-7][0-9]|58[0-6])$"
@@ -311,7 +322,7 @@ class TargetIn(BaseModel):
     )
     position: Position = Field(
         description="[m], primary workspace frame: inside the primary arm's box (GET "
-        "/api/v1/cell, `box.lo` .. `box.hi`, bounds included) and within its reach.",
+        "/api/v1/cell, `box.lo` .. `box.hi`, bounds included) and within its `reach`.",
         json_schema_extra={IN_BOX: "primary"},
     )
     wxyz: Wxyz | None = None

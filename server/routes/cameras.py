@@ -18,6 +18,7 @@ from server.schemas import (
     IntrinsicsIn,
     Name,
     RigidIn,
+    WholeInt,
 )
 from server.services import Services
 from server.validation import MAX_ABS_POSITION_M, NAME_PATTERN
@@ -58,8 +59,8 @@ class CameraIn(BaseModel):
         json_schema_extra={EQUALS_PATH: "name"},
     )
     workspace: Name = Field(description="Workspace whose frame the extrinsics are in.")
-    width: int = Field(gt=0, le=20000, description="Image width [px].")
-    height: int = Field(gt=0, le=20000, description="Image height [px].")
+    width: WholeInt = Field(gt=0, le=20000, description="Image width [px].")
+    height: WholeInt = Field(gt=0, le=20000, description="Image height [px].")
     K: IntrinsicsIn = Field(description="3x3 intrinsics [px] (rows), or 9 numbers row-major.")
     dist: DistortionIn = Field(default_factory=list, description="Distortion coefficients.")
     T_workspace_camera: RigidIn = Field(

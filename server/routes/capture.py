@@ -29,6 +29,7 @@ from server.schemas import (
     IntrinsicsIn,
     Name,
     RigidIn,
+    WholeInt,
     documented_as,
 )
 from server.services import Services
@@ -119,8 +120,8 @@ class CameraParamsIn(BaseModel):
     )
     K: IntrinsicsIn
     dist: DistortionIn = Field(default_factory=list)
-    width: int | None = Field(None, gt=0, le=20000, description="Image width [px].")
-    height: int | None = Field(None, gt=0, le=20000, description="Image height [px].")
+    width: WholeInt | None = Field(None, gt=0, le=20000, description="Image width [px].")
+    height: WholeInt | None = Field(None, gt=0, le=20000, description="Image height [px].")
     T_workspace_camera: RigidIn
 
 
@@ -248,6 +249,12 @@ def _inline_camera(raw: str, width: int, height: int) -> CameraModel:
             "camera_params.T_workspace_camera: required (4x4 camera pose in the workspace)",
             field="camera_params.T_workspace_camera",
         )
+    try:
+        CameraParamsIn.model_validate(d)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(["camera_params", *(str(p) for p in first["loc"])])
+        raise InvalidInputError(f"{where}: {first['msg']}", field=where) from None
     try:
         cam = CameraModel.create(
             "upload",

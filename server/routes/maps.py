@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Annotated, Any
 
 import anyio
@@ -12,6 +14,7 @@ from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 
 from server.audit import AuditAction
+from server.errors import ConflictError, InvalidInputError
 from server.routes.deps import AUTH, command, errors, services
 from server.schemas import EvaluateBatch, EvaluateOne, MapIn, MapList, MapOut, PoseBatchOut, PoseOut
 from server.services import Services
@@ -43,11 +46,24 @@ def _fit_limiter(request: Request) -> anyio.CapacityLimiter:
 )
 async def create_map(body: MapIn, request: Request, svc: Svc) -> MapOut:
     """Fit a map from `primary`'s keypoints to `follower`'s (matched by name) and store it."""
-    record = await anyio.to_thread.run_sync(
-        lambda: svc.maps.create(body.primary, body.follower, body.method, body.options),
-        limiter=_fit_limiter(request),
-    )
+    with _state_conflicts():
+        record = await anyio.to_thread.run_sync(
+            lambda: svc.maps.create(body.primary, body.follower, body.method, body.options),
+            limiter=_fit_limiter(request),
+        )
     return MapOut.of(record)
+
+
+@contextmanager
+def _state_conflicts() -> Iterator[None]:
+    """Too few keypoints in a workspace is the stored workspace's state, not the request's
+    shape (as too_few_shared_keypoints): 409, same code, message and field."""
+    try:
+        yield
+    except InvalidInputError as exc:
+        if exc.code != "too_few_keypoints":
+            raise
+        raise ConflictError(str(exc), field=exc.field, code=exc.code) from None
 
 
 @router.get("", operation_id="list_maps", responses=errors(422))
@@ -84,9 +100,10 @@ def delete_map(id: MapId, svc: Svc) -> Response:
 )
 async def refit_map(id: MapId, request: Request, svc: Svc) -> MapOut:
     """Fit again from the workspaces' current keypoints (clears `stale`)."""
-    record = await anyio.to_thread.run_sync(
-        lambda: svc.maps.refit(id), limiter=_fit_limiter(request)
-    )
+    with _state_conflicts():
+        record = await anyio.to_thread.run_sync(
+            lambda: svc.maps.refit(id), limiter=_fit_limiter(request)
+        )
     return MapOut.of(record)
 
 

@@ -128,22 +128,30 @@ def _same_presence(names: list[str], items: list[Any]) -> None:
 
 
 @cache
-def _boxes(base_url: str) -> dict[str, tuple[list[float], list[float]]]:
-    """Each role's arm box, as GET /api/v1/cell answers (the rule's own source). The
-    credentials are the run's: REPLICA_FUZZ_AUTHORIZATION, the Authorization header value."""
+def _arms(base_url: str) -> dict[str, dict[str, Any]]:
+    """Each role's arm, as GET /api/v1/cell answers (the rule's own source: box and reach).
+    The credentials are the run's: REPLICA_FUZZ_AUTHORIZATION, the Authorization value."""
     origin = base_url.split("/api/")[0].rstrip("/")
     auth = os.environ.get("REPLICA_FUZZ_AUTHORIZATION", "")
     cell = requests.get(f"{origin}/api/v1/cell", headers={"Authorization": auth}, timeout=30)
     cell.raise_for_status()
-    return {a["role"]: (a["box"]["lo"], a["box"]["hi"]) for a in cell.json()["arms"]}
+    return {a["role"]: a for a in cell.json()["arms"]}
 
 
-def _in_box(value: list[Any], box: tuple[list[float], list[float]]) -> list[float]:
-    """Into the middle half of the box: inside it, and (for a sane cell) within reach."""
-    lo, hi = (np.asarray(b, dtype=float) for b in box)
-    centre, half = (lo + hi) / 2, (hi - lo) / 2
-    rel = np.clip((np.asarray(value, dtype=float) - centre) / np.where(half > 0, half, 1), -1, 1)
-    return [float(v) for v in centre + 0.5 * half * rel]
+def _in_box(value: list[Any], arm: dict[str, Any]) -> list[float]:
+    """Into the box, then towards the shoulder until even a flange pointing straight away
+    from it is within reach (|flange - shoulder| <= |p - shoulder| + flange_behind_tcp_m)."""
+    lo, hi = (np.asarray(arm["box"][k], dtype=float) for k in ("lo", "hi"))
+    p = np.clip(np.asarray(value, dtype=float), lo, hi)
+    reach = arm["reach"]
+    shoulder = np.asarray(reach["shoulder"], dtype=float)
+    room = reach["reach_m"] - reach["flange_behind_tcp_m"] - 1e-3
+    d = float(np.linalg.norm(p - shoulder))
+    if d > room > 0:
+        p = shoulder + (p - shoulder) * (room / d)
+    if np.any(p < lo) or np.any(p > hi):
+        p = np.clip(p, lo, hi)  # a box mostly out of reach: the nearest box point
+    return [float(v) for v in p]
 
 
 def project(
@@ -171,9 +179,9 @@ def project(
     if RIGID in schema and isinstance(value, list) and len(value) == 4:
         value = _rigid(value)
     if IN_BOX in schema and isinstance(value, list) and len(value) == 3 and base_url:
-        box = _boxes(base_url).get(schema[IN_BOX])
-        if box is not None:
-            value = _in_box(value, box)
+        arm = _arms(base_url).get(schema[IN_BOX])
+        if arm is not None:
+            value = _in_box(value, arm)
     if SAME_PRESENCE in schema and isinstance(value, list):
         _same_presence(schema[SAME_PRESENCE], value)
     if isinstance(value, dict):

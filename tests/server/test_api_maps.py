@@ -77,10 +77,11 @@ async def test_too_few_shared_keypoint_names_is_409(cell):
     assert "share 0" in r.json()["error"]["message"]
 
 
-async def test_workspace_with_too_few_keypoints_is_422(cell):
+async def test_workspace_with_too_few_keypoints_is_409(cell):
+    # The stored workspace's state, not the request's shape: 409, as too few shared names.
     await cell.post(WS, json=workspace("empty", "right_arm", {}))
     r = await cell.post(MAPS, json={**FIT, "follower": "empty"})
-    assert r.status_code == 422
+    assert r.status_code == 409
     assert r.json()["error"]["code"] == "too_few_keypoints"
     assert r.json()["error"]["field"] == "follower"
 
@@ -267,7 +268,7 @@ async def test_sharing_fewer_names_than_the_method_needs_is_409(client):
     # The same two shared names are enough for a method that needs fewer.
     r = await client.post(MAPS, json={"primary": "a", "follower": "b", "method": "rdiff"})
     assert r.status_code == 201 and r.json()["keypoints"] == ["blue", "red"]
-    # A workspace with fewer keypoints than the method needs at all: 422.
+    # A workspace with fewer keypoints than the method needs at all: 409.
     await client.post(WS, json=workspace("c", "right_arm", {"red": [0.5, 0.2, 1.0]}))
     r = await client.post(MAPS, json={"primary": "a", "follower": "c", "method": "tadiff"})
-    assert r.status_code == 422 and r.json()["error"]["code"] == "too_few_keypoints"
+    assert r.status_code == 409 and r.json()["error"]["code"] == "too_few_keypoints"
