@@ -104,6 +104,8 @@ class CameraList(BaseModel):
 
 def camera_model(name: str, body: Any) -> CameraModel:
     """Validate a camera body into a CameraModel (422 naming the field)."""
+    for field in ("K", "T_workspace_camera"):
+        no_booleans(getattr(body, field), field)
     try:
         cam = CameraModel.create(
             name, body.K, body.dist, body.width, body.height, body.T_workspace_camera
@@ -113,6 +115,16 @@ def camera_model(name: str, body: Any) -> CameraModel:
         raise InvalidInputError(str(exc).removeprefix("camera."), field=field) from None
     check_camera_bounds(cam)
     return cam
+
+
+def no_booleans(value: Any, field: str) -> None:
+    # JSON true/false are not numbers (numpy would read them as 1 and 0).
+    items = value if isinstance(value, list) else [value]
+    for item in items:
+        if isinstance(item, bool):
+            raise InvalidInputError(f"{field}: must be numbers (got a boolean)", field=field)
+        if isinstance(item, list):
+            no_booleans(item, field)
 
 
 def check_camera_bounds(cam: CameraModel, prefix: str = "") -> None:

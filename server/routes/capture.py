@@ -20,7 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError,
 
 from server import camera_store as cs
 from server.errors import InvalidInputError, NotFoundError
-from server.routes.cameras import check_camera_bounds
+from server.routes.cameras import check_camera_bounds, no_booleans
 from server.routes.deps import ADMIN, AUTH, errors, services
 from server.schemas import (
     PRINCIPAL_POINT,
@@ -249,6 +249,8 @@ def _inline_camera(raw: str, width: int, height: int) -> CameraModel:
             "camera_params.T_workspace_camera: required (4x4 camera pose in the workspace)",
             field="camera_params.T_workspace_camera",
         )
+    for key in ("K", "T_workspace_camera"):
+        no_booleans(d[key], f"camera_params.{key}")
     try:
         CameraParamsIn.model_validate(d)
     except ValidationError as exc:

@@ -100,7 +100,7 @@ def _inside(v: float, size: float) -> float:
 
 def _principal_point(names: dict[str, str], body: dict[str, Any]) -> None:
     K, w, h = body.get(names["K"]), body.get(names["width"]), body.get(names["height"])
-    if not isinstance(K, list) or not isinstance(w, int) or not isinstance(h, int):
+    if not isinstance(K, list) or not _is_type(w, "number") or not _is_type(h, "number"):
         return
     if len(K) == 3 and all(isinstance(r, list) and len(r) == 3 for r in K):
         K[0][2], K[1][2] = _inside(K[0][2], w), _inside(K[1][2], h)
