@@ -83,6 +83,7 @@ def failures(report_dir: Path) -> Counter[tuple[str, str, int, str]]:
 
 # Parametrised in this order on purpose: the admin's run deletes and rewrites, so it comes last.
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # a role's run takes minutes (the default cap is 300 s)
 @pytest.mark.parametrize("role", ROLES)
 def test_schemathesis_finds_no_failure_as_each_role(
     role: str, fuzzed: tuple[LiveServer, dict], tmp_path: Path
