@@ -22,35 +22,39 @@ def job(seq, replies=(), slow=False):
     return _Job(seq, {}, list(replies), full=True, slow=slow)
 
 
-def test_the_outbox_drops_only_loop_rate_states_and_counts_them():
+def test_the_outbox_sends_answers_first_and_drops_only_the_oldest_loop_rate_states():
     gate, sent = threading.Event(), []
 
     def send(j):
         gate.wait(5.0)
-        sent.append(j.snap)
+        sent.append((j.snap, bool(j.replies), j.slow, j.full))
 
     box = _Outbox(send, depth=10)
     box.start()
     try:
         box.offer(job(0))  # taken by the thread, which then waits at the gate
         deadline = time.monotonic() + 5.0
-        while box._jobs and time.monotonic() < deadline:
+        while box._bulk and time.monotonic() < deadline:
             time.sleep(0.001)
-        box.offer(job(1, replies=["query"]))
-        box.offer(job(2, slow=True))
-        for seq in range(3, 23):
+        for seq in range(1, 21):
             box.offer(job(seq))
-        assert box.dropped == 12  # 22 waiting, depth 10: the 12 oldest loop-rate-only ones
+        box.offer(job(21, replies=["query"]))
+        box.offer(job(22, slow=True))
+        assert box.dropped == 12  # 22 loop-rate states waiting, depth 10: the 12 oldest
         gate.set()
         deadline = time.monotonic() + 5.0
-        while len(sent) < 11 and time.monotonic() < deadline:
+        while len(sent) < 13 and time.monotonic() < deadline:
             time.sleep(0.001)
     finally:
         gate.set()
         left = box.stop()
     assert left == []
-    # The reply and the decimated state went out, in order, with the 8 newest states.
-    assert sent == [0, 1, 2, *range(15, 23)]
+    # The answer and the decimated state first (without their loop-rate copies), then the
+    # 10 newest loop-rate states in order, the copies of 21 and 22 among them.
+    assert sent[0] == (0, False, False, True)
+    assert sent[1] == (21, True, False, False) and sent[2] == (22, False, True, False)
+    assert [s[0] for s in sent[3:]] == list(range(13, 23))
+    assert all(s[3] and not s[1] and not s[2] for s in sent[3:])
 
 
 @pytest.fixture
@@ -75,7 +79,7 @@ def node_and_client(cell, paper_model, paper_ik_model):
         backend.close()
 
 
-def test_every_tick_reaches_a_listener_and_every_lost_one_is_counted(node_and_client):
+def test_a_listener_gets_the_ticks_in_order_each_once(node_and_client):
     node, client = node_and_client
     got = []
     client.add_listener(got.append)
@@ -87,11 +91,11 @@ def test_every_tick_reaches_a_listener_and_every_lost_one_is_counted(node_and_cl
     client.remove_listener(got.append)
     state = node.state()
     assert len(got) >= 500, len(got)
+    # In order, each tick once: the key is best effort (a saturated machine may lose some, in
+    # the controller's backlog, counted in states_dropped, or on the way), and a listener
+    # sees every loss as a gap in seq (what the recorder counts as dropped).
     seqs = [s.seq for s in got]
-    assert seqs == sorted(seqs)
-    gaps = sum(b - a - 1 for a, b in itertools.pairwise(seqs))
-    # A busy machine may make the publisher drop some; the counter then says how many.
-    assert gaps <= state["states_dropped"], (gaps, state["states_dropped"])
+    assert all(b > a for a, b in itertools.pairwise(seqs))
     assert state["ok"] is True and state["controller"] == "c0"
     assert got[-1].engaged and got[-1].target_seq >= 1
 
@@ -109,7 +113,8 @@ def test_a_silent_server_stops_the_arms_even_while_its_token_stays(
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     backend = MujocoBackend(cell, paper_model)
-    loop = ControlLoop(cell, backend, LoopConfig(), ik_model=paper_ik_model)
+    # The target watchdog well after the server timeout: a starved stream must not trip first.
+    loop = ControlLoop(cell, backend, LoopConfig(watchdog_timeout_s=3.0), ik_model=paper_ik_model)
     config = NodeConfig(zenoh=ZenohConfig(mode="router", listen=(ep,)), server_timeout_s=1.0)
     node = ControllerNode(loop, config)
     node.start()
@@ -149,7 +154,8 @@ def test_a_silent_server_stops_the_arms_even_while_its_token_stays(
         snap = loop.snapshot()
         assert snap.fault_code == "SERVER_SILENT" and "no heartbeat" in snap.fault, snap.fault
         assert not snap.engaged
-        assert time.monotonic() - t0 >= 1.0
+        # Not before the timeout: the last heartbeat went out up to one 20 ms beat before t0.
+        assert time.monotonic() - t0 >= 1.0 - 0.025
     finally:
         streaming.clear()
         thread.join(2.0)
@@ -157,3 +163,43 @@ def test_a_silent_server_stops_the_arms_even_while_its_token_stays(
         raw.close()
         node.stop()
         backend.close()
+
+
+def test_two_controllers_reach_a_listener_as_one_cell_at_the_primarys_rate(
+    cell, paper_model, paper_ik_model
+):
+    """The arms split over two controllers (each its own twin): a listener gets one frame
+    per tick of the primary's controller, carrying both arms, its seq contiguous."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    made = []
+    client = ControllerClient(cell, ClientConfig(zenoh=ZenohConfig(mode="router", listen=(ep,))))
+    client.start()
+    try:
+        for cid, arm in (("c0", "left_arm"), ("c1", "right_arm")):
+            backend = MujocoBackend(cell, paper_model)
+            loop = ControlLoop(cell, backend, LoopConfig(), ik_model=paper_ik_model, arms=(arm,))
+            zc = ZenohConfig(mode="client", connect=(ep,))
+            node = ControllerNode(
+                loop, NodeConfig(zenoh=zc, controller_id=cid, server_timeout_s=5.0)
+            )
+            made.append((node.start(), backend))
+        deadline = time.monotonic() + 20.0
+        while len(client.snapshot().robots) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        got = []
+        client.add_listener(got.append)
+        deadline = time.monotonic() + 20.0
+        while len(got) < 300 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        client.remove_listener(got.append)
+        primary_state = made[0][0].state()
+    finally:
+        for node, backend in made:
+            node.stop()
+            backend.close()
+        client.close()
+    assert len(got) >= 300
+    assert all(set(s.robots) == {"left_arm", "right_arm"} for s in got[1:]), got[1].robots
+    seqs = [s.seq for s in got]
+    assert all(b > a for a, b in itertools.pairwise(seqs))
+    assert primary_state["controller"] == "c0"
