@@ -209,7 +209,6 @@ def _body_schema(case: Any) -> Any:
     return None
 
 
-@schemathesis.hook
 def before_call(ctx: Any, case: Any, kwargs: dict[str, Any]) -> None:
     meta = case.meta
     if meta is None or not meta.generation.mode.is_positive:
@@ -224,3 +223,9 @@ def before_call(ctx: Any, case: Any, kwargs: dict[str, Any]) -> None:
     base_url = case.operation.schema.get_base_url()
     path = dict(case.path_parameters or {})
     case.body = project(schema, case.body, root, path, base_url)
+
+
+# A global hook: registered only when schemathesis loads this module as its hooks module, so
+# importing `project` (tests/server/test_schema_rules.py) leaves the in-process fuzz alone.
+if os.environ.get("SCHEMATHESIS_HOOKS") == __name__:
+    schemathesis.hook(before_call)
