@@ -138,7 +138,8 @@ class TeleopService:
         lo, hi = np.asarray(self.config.box_lo_m), np.asarray(self.config.box_hi_m)
         if np.any(np.asarray(pos) < lo) or np.any(np.asarray(pos) > hi):
             raise InvalidInputError(
-                f"position: {list(pos)} is outside the workspace box {list(lo)} .. {list(hi)} m",
+                f"position: {[float(v) for v in pos]} is outside the workspace box "
+                f"{lo.tolist()} .. {hi.tolist()} m",
                 field="position",
                 code="outside_workspace",
             )
@@ -254,8 +255,11 @@ class TeleopService:
         if robot not in roles and (self._roles is not None or not self._is_workspace_robot(robot)):
             raise NotFoundError(f"robot '{robot}' is not part of the cell", field="robot")
         if roles.get(robot) == "primary":
-            raise InvalidInputError(
-                f"robot: '{robot}' is the primary; maps drive followers", field="robot"
+            # 409 like an unknown robot's 404: the cell's roles are state, not the request's.
+            raise ConflictError(
+                f"robot: '{robot}' is the primary; maps drive followers",
+                field="robot",
+                code="not_a_follower",
             )
         with self._lock:
             fitted = None

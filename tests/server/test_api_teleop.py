@@ -88,7 +88,9 @@ async def test_primary_target_nan_is_422(cell):
 async def test_map_assignment_rules(cell):
     map_id = await rdiff_map(cell)
     r = await cell.put(f"{T}/followers/left_arm/map", json={"map_id": map_id})
-    assert r.status_code == 422 and r.json()["error"]["field"] == "robot"
+    err = r.json()["error"]
+    assert r.status_code == 409 and err["field"] == "robot" and err["code"] == "not_a_follower"
+    assert "'left_arm' is the primary" in err["message"]
     r = await cell.put(f"{T}/followers/ghost/map", json={"map_id": map_id})
     assert r.status_code == 404
     r = await cell.put(f"{T}/followers/right_arm/map", json={"map_id": 999})
