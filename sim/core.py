@@ -274,6 +274,7 @@ class ControlCore:
         self._t = 0.0
         self._seq = 0
         self._parts: dict[str, float] = dict.fromkeys(STEP_PARTS, 0.0)
+        self._fault_kept = False  # a fault_now one: not cleared by states flowing again
         self._v_ff = np.zeros(3)
         self._w_ff = np.zeros(3)
         self._stopping_t0: float | None = None
@@ -385,7 +386,7 @@ class ControlCore:
             return self._output(inputs, joint_states, {}, {}, 1.0, None, self._zeros(), grip)
         finally:
             self._parts["ik_fk"] = time.perf_counter() - t0
-        if self._fault is not None and self._fault[0] is Fault.BACKEND:
+        if self._fault is not None and self._fault[0] is Fault.BACKEND and not self._fault_kept:
             # The arms answer again: say so, but stay disengaged until engage().
             self._fault = (Fault.ESTOP, "") if self._estop else None
         actual: dict[str, tuple[np.ndarray, np.ndarray]] = {}
@@ -501,8 +502,11 @@ class ControlCore:
 
     def fault_now(self, code: Fault, detail: str) -> None:
         """Latch a fault between steps (a runner that could not send the commands); the next
-        step reports it."""
+        step reports it, and it stays until engage or reset: the arms still answering says
+        nothing about commands reaching them (a read failure, in contrast, clears once the
+        states flow again)."""
         self._on_fault(code, detail)
+        self._fault_kept = True
 
     # ------------------------------------------------------------------ internals
     def _apply(self, inputs: StepInputs) -> None:
@@ -585,6 +589,7 @@ class ControlCore:
         return {r: np.zeros(6) for r in self._arms}
 
     def _on_fault(self, code: Fault, detail: str) -> None:
+        self._fault_kept = False
         if not self._estop:  # a latched e-stop stays the headline
             self._fault = (code, detail)
         self._engaged = False

@@ -145,6 +145,19 @@ def test_a_runner_fault_stops_every_arm_and_needs_engage(core, cell, code):
         assert out.snapshot.fault is None
 
 
+def test_a_fault_latched_between_steps_is_reported_by_the_next(core, cell):
+    """fault_now (the runner could not send a tick's commands): the next step stops every arm
+    and names the fault's code and detail."""
+    arms = Arms(cell)
+    goal = HOME + np.array([0.05, 0.0, 0.0])
+    run(core, arms, 100, goal, commands=(Command.ENGAGE,))
+    core.fault_now(Fault.BACKEND, "send failed: link down")
+    out = core.step(StepInputs(target=target(goal, 9000, core.loop_time_s)), arms.states(), DT)
+    assert out.snapshot.fault_code == "BACKEND" and not out.snapshot.engaged
+    assert out.snapshot.fault == f"{Fault.BACKEND.value}: send failed: link down"
+    assert all(not np.any(v) for v in out.commands.values())
+
+
 def test_missing_joint_state_is_a_backend_fault(core, cell):
     arms = Arms(cell)
     states = arms.states()
