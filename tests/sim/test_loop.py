@@ -437,7 +437,11 @@ def test_yield_to_ticks_returns_only_in_the_gaps_between_ticks(make_loop):
         t0 = time.perf_counter()
         loop.yield_to_ticks(clear_s=0.05, timeout_s=0.03)
         waited = time.perf_counter() - t0
-        time.sleep(0.05)  # one more tick after the last return, to judge it
+        # One more tick after the last return, to judge it (waited for, not slept: a loaded
+        # machine may hold the loop's thread off for a while).
+        last = time.perf_counter()
+        while not any(a > last for a, _ in spans) and time.perf_counter() - last < 30.0:
+            time.sleep(0.005)
     finally:
         loop.stop()
 
