@@ -120,8 +120,9 @@ class _Outbox:
     states); loop-rate states go in order, and when more than `depth` wait the oldest are
     dropped and counted."""
 
-    def __init__(self, send: Any, depth: int = 250) -> None:
+    def __init__(self, send: Any, depth: int = 250, on_job: Any = None) -> None:
         self._send = send
+        self._on_job = on_job
         self._depth = depth
         self._urgent: deque[_Job] = deque()
         self._bulk: deque[_Job] = deque()
@@ -167,6 +168,8 @@ class _Outbox:
                 if self._stopped:
                     return
                 job = (self._urgent or self._bulk).popleft()
+            if self._on_job is not None:
+                self._on_job()  # per job until it takes: the loop's class is known late
             try:
                 self._send(job)
             except Exception:  # the thread must outlive a bad payload or a closed session
@@ -198,7 +201,9 @@ class ControllerNode:
         self._slow_pub: Any = None
         self.targets_rejected = 0
         self.estop_sent_s = math.nan  # time.time() when the last e-stop's zeros went out
-        self._outbox = _Outbox(self._send)
+        # Boosted like Zenoh's callback threads: it encodes Python while holding the GIL, and
+        # preempted there it would hold the loop's thread up (priority inversion).
+        self._outbox = _Outbox(self._send, on_job=self._boost)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> ControllerNode:
