@@ -120,9 +120,11 @@ class _Record:
         self.followers = followers
         self.data = np.full((capacity, 11 + 7 * len(followers)), np.nan)
         self.n = 0
+        self.lost = 0  # ticks past the capacity: the run is then refused, never scored
 
     def add(self, s: Any, primary: str, moving: bool, t_s: float) -> None:
         if self.n >= len(self.data):
+            self.lost += 1
             return
         p = s.robots[primary]
         row = self.data[self.n]
@@ -280,8 +282,10 @@ def _trial(
     loop = ControlLoop(cell, backend, config, ik_model=ik_model)
     for name in followers:
         loop.set_follower_map(name, maps[name], map_id=method, force=True)
-    # Real time can run a few more ticks than planned (skipped slots): leave room.
-    rec = _Record(n_ticks + round(2 * rate_hz) + 1000, followers)
+    # Real time runs more ticks than planned: each streamed target wakes one (at most
+    # 1 / wake_min_spacing times the rate, docs/control.md), and a late start adds some.
+    spacing = config.wake_min_spacing or 1.0
+    rec = _Record(round((n_ticks + 2 * rate_hz) / spacing) + 1000, followers)
     moving_flag = [False]
 
     clock: list[float | None] = [None]  # wall-clock start of a real-time run
@@ -331,6 +335,10 @@ def _trial(
         loop.stop()
         backend.close()
 
+    if rec.lost:
+        from server.errors import ServerError
+
+        raise ServerError(f"bench replicate: {rec.lost} ticks past the record's capacity")
     t = rec.t
     moving = rec.moving
     per_follower: dict[str, dict[str, Any]] = {}
