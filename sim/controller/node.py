@@ -4,8 +4,9 @@ It subscribes to the cell's primary target and the server heartbeat, answers com
 reply is the state after the command took effect: sent once the first tick that applied it
 has run), publishes its state every tick (only while someone subscribes) and decimated, and
 holds a liveliness token. No web request shares its process, so none can delay a tick; the
-loop's thread only decides what goes out after a tick, and a publisher thread encodes and
-sends it (`_Outbox`), so a recorder subscribing to every tick costs the tick nothing.
+loop's thread only decides what goes out after a tick, and two publisher threads encode and
+send it (`_Outbox`: replies and the decimated key on one, the lossless every-tick key on the
+other), so a recorder subscribing to every tick costs the tick nothing.
 
 Safety across the process boundary:
 - e-stop: the command's callback sends zero velocity to every arm at once (Zenoh's thread),
@@ -115,10 +116,14 @@ class _Job:
 
 
 class _Outbox:
-    """The publisher thread: encodes each job's state payload and sends it. Replies and the
-    decimated state go first (a command's answer never waits behind a backlog of loop-rate
-    states); loop-rate states go in order, and when more than `depth` wait the oldest are
-    dropped and counted."""
+    """The publisher threads: each encodes its jobs' state payload and sends it.
+
+    Two threads, so that the loop-rate key may wait for Zenoh (it is sent with congestion
+    control BLOCK: lossless) without ever holding back a command's answer or the decimated
+    state: replies and the decimated state go out from the urgent thread, at once, whatever
+    the loop-rate thread waits for. Loop-rate states go in order; the loop's thread only
+    appends (it never waits), and when more than `depth` wait the oldest are dropped and
+    counted (`dropped`): the bound on how far a stalled subscriber can hold the key back."""
 
     def __init__(self, send: Any, depth: int = 250, on_job: Any = None) -> None:
         self._send = send
@@ -129,10 +134,16 @@ class _Outbox:
         self._cond = threading.Condition(threading.Lock())
         self._stopped = False
         self.dropped = 0
-        self._thread = threading.Thread(target=self._run, name="replica-outbox", daemon=True)
+        self._threads = [
+            threading.Thread(
+                target=self._run, args=(queue, name), name=f"replica-{name}", daemon=True
+            )
+            for queue, name in ((self._urgent, "outbox"), (self._bulk, "outbox-state"))
+        ]
 
     def start(self) -> None:
-        self._thread.start()
+        for thread in self._threads:
+            thread.start()
 
     def offer(self, job: _Job) -> None:
         with self._cond:
@@ -146,34 +157,36 @@ class _Outbox:
             while len(self._bulk) > self._depth:
                 self._bulk.popleft()
                 self.dropped += 1
-            self._cond.notify()
+            self._cond.notify_all()
 
     def stop(self) -> list[_Job]:
-        """Stop the thread; returns the jobs it did not send."""
+        """Stop the threads; returns the jobs they did not send."""
         with self._cond:
             self._stopped = True
-            self._cond.notify()
-        if self._thread.is_alive():
-            self._thread.join(2.0)
+            self._cond.notify_all()
+        for thread in self._threads:
+            if thread.is_alive():
+                thread.join(2.0)
         with self._cond:
             left = [*self._urgent, *self._bulk]
-            self._urgent, self._bulk = deque(), deque()
+            self._urgent.clear()
+            self._bulk.clear()
         return left
 
-    def _run(self) -> None:
+    def _run(self, queue: deque[_Job], name: str) -> None:
         while True:
             with self._cond:
-                while not (self._urgent or self._bulk) and not self._stopped:
+                while not queue and not self._stopped:
                     self._cond.wait()
                 if self._stopped:
                     return
-                job = (self._urgent or self._bulk).popleft()
+                job = queue.popleft()
             if self._on_job is not None:
                 self._on_job()  # per job until it takes: the loop's class is known late
             try:
                 self._send(job)
             except Exception:  # the thread must outlive a bad payload or a closed session
-                log.exception("controller: sending a state failed")
+                log.exception("controller: sending a state failed (%s)", name)
 
 
 class ControllerNode:
@@ -201,8 +214,8 @@ class ControllerNode:
         self._slow_pub: Any = None
         self.targets_rejected = 0
         self.estop_sent_s = math.nan  # time.time() when the last e-stop's zeros went out
-        # Boosted like Zenoh's callback threads: it encodes Python while holding the GIL, and
-        # preempted there it would hold the loop's thread up (priority inversion).
+        # Boosted like Zenoh's callback threads: they encode Python while holding the GIL, and
+        # preempted there they would hold the loop's thread up (priority inversion).
         self._outbox = _Outbox(self._send, on_job=self._boost)
 
     # ------------------------------------------------------------------ lifecycle
@@ -210,7 +223,18 @@ class ControllerNode:
         k = self.keys
         self._session = s = open_session(self.config.zenoh)
         try:
-            self._state_pub = s.declare_publisher(k.state(self.id))
+            import zenoh
+
+            # The loop-rate key is lossless: BLOCK waits for room in Zenoh's queue (on the
+            # outbox's own thread, bounded by its depth) where DROP lost ticks whenever
+            # Zenoh's I/O threads fell behind on a loaded machine. At a lower priority than
+            # the rest, it has a queue of its own: replies and the decimated key never
+            # wait behind it.
+            self._state_pub = s.declare_publisher(
+                k.state(self.id),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                priority=zenoh.Priority.DATA_LOW,
+            )
             self._slow_pub = s.declare_publisher(k.state_slow(self.id))
             self._declared += [
                 self._state_pub,
@@ -408,7 +432,8 @@ class ControllerNode:
         self._outbox.offer(_Job(snap, extras, replies, full, slow))
 
     def _send(self, job: _Job) -> None:
-        # The publisher thread: encoding is most of the cost (~0.1 ms for four arms).
+        # An outbox thread: encoding is most of the cost (~0.1 ms for four arms). A loop-rate
+        # put may wait (BLOCK) with the GIL released; it is alone on its thread.
         payload = _encode(job.snap, job.extras)
         for query in job.replies:
             self._reply(query, None, payload)

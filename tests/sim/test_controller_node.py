@@ -22,37 +22,46 @@ def job(seq, replies=(), slow=False):
     return _Job(seq, {}, list(replies), full=True, slow=slow)
 
 
-def test_the_outbox_sends_answers_first_and_drops_only_the_oldest_loop_rate_states():
-    gate, sent = threading.Event(), []
+def test_the_outbox_answers_while_the_loop_rate_key_waits_and_drops_only_its_oldest():
+    """The loop-rate key's put may block (congestion control BLOCK): here it waits at a
+    gate. Answers and the decimated state still go out at once, on their own thread, and
+    the loop-rate backlog keeps its newest `depth` states, in order."""
+    gate, sent, lock = threading.Event(), [], threading.Lock()
 
     def send(j):
-        gate.wait(5.0)
-        sent.append((j.snap, bool(j.replies), j.slow, j.full))
+        if j.full:
+            gate.wait(5.0)
+        with lock:
+            sent.append((j.snap, bool(j.replies), j.slow, j.full))
+
+    def wait_until(predicate):
+        deadline = time.monotonic() + 5.0
+        while not predicate() and time.monotonic() < deadline:
+            time.sleep(0.001)
 
     box = _Outbox(send, depth=10)
     box.start()
     try:
-        box.offer(job(0))  # taken by the thread, which then waits at the gate
-        deadline = time.monotonic() + 5.0
-        while box._bulk and time.monotonic() < deadline:
-            time.sleep(0.001)
+        box.offer(job(0))  # taken by the loop-rate thread, which then waits at the gate
+        wait_until(lambda: not box._bulk)
         for seq in range(1, 21):
             box.offer(job(seq))
         box.offer(job(21, replies=["query"]))
         box.offer(job(22, slow=True))
+        # The answer and the decimated state (without their loop-rate copies), while the
+        # loop-rate thread still waits.
+        wait_until(lambda: len(sent) >= 2)
+        assert sent == [(21, True, False, False), (22, False, True, False)]
         assert box.dropped == 12  # 22 loop-rate states waiting, depth 10: the 12 oldest
         gate.set()
-        deadline = time.monotonic() + 5.0
-        while len(sent) < 13 and time.monotonic() < deadline:
-            time.sleep(0.001)
+        wait_until(lambda: len(sent) >= 13)
     finally:
         gate.set()
         left = box.stop()
     assert left == []
-    # The answer and the decimated state first (without their loop-rate copies), then the
-    # 10 newest loop-rate states in order, the copies of 21 and 22 among them.
-    assert sent[0] == (0, False, False, True)
-    assert sent[1] == (21, True, False, False) and sent[2] == (22, False, True, False)
+    # Then 0 (held at the gate) and the 10 newest loop-rate states in order, the copies of
+    # 21 and 22 among them.
+    assert sent[2] == (0, False, False, True)
     assert [s[0] for s in sent[3:]] == list(range(13, 23))
     assert all(s[3] and not s[1] and not s[2] for s in sent[3:])
 
@@ -91,13 +100,91 @@ def test_a_listener_gets_the_ticks_in_order_each_once(node_and_client):
     client.remove_listener(got.append)
     state = node.state()
     assert len(got) >= 500, len(got)
-    # In order, each tick once: the key is best effort (a saturated machine may lose some, in
-    # the controller's backlog, counted in states_dropped, or on the way), and a listener
-    # sees every loss as a gap in seq (what the recorder counts as dropped).
+    # In order, each tick once, none lost (the key is sent with BLOCK; only a backlog over
+    # the outbox's depth would be dropped, counted in states_dropped).
     seqs = [s.seq for s in got]
-    assert all(b > a for a, b in itertools.pairwise(seqs))
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    assert state["states_dropped"] == 0
     assert state["ok"] is True and state["controller"] == "c0"
     assert got[-1].engaged and got[-1].target_seq >= 1
+
+
+SMALL_TCP_BUFFERS = "#so_sndbuf=16384;so_rcvbuf=16384"
+"""Link options with which a stalled reader congests the link after ~70 states (~190 kB with
+Zenoh's own queue; the kernel's autotuned buffers hold seconds of them on loopback)."""
+STALL_EVERY, STALL_TICKS = 300, 200
+"""The listener stalls every 300 ticks until the loop ran 200 more (at most 1 s): a backlog of
+200 states whatever the loop's rate (more than the link holds, less than the outbox's depth
+of 250)."""
+
+
+def test_a_stalled_listener_gets_every_tick_while_commands_are_answered(
+    cell, paper_model, paper_ik_model
+):
+    """A recorder whose callback stalls (see STALL_TICKS) on a link with small buffers: the
+    every-tick key congests and the controller's put waits (BLOCK; with DROP, 5-15 % of the
+    ticks were lost here). The listener still gets every seq, and another server's commands
+    are answered meanwhile (their replies do not queue behind the waiting states)."""
+    ep_slow, ep_cmd = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
+    slow = ControllerClient(
+        cell,
+        ClientConfig(zenoh=ZenohConfig(mode="router", listen=(ep_slow + SMALL_TCP_BUFFERS,))),
+    )
+    cmd = ControllerClient(cell, ClientConfig(zenoh=ZenohConfig(mode="router", listen=(ep_cmd,))))
+    slow.start()
+    cmd.start()
+    backend = MujocoBackend(cell, paper_model)
+    loop = ControlLoop(cell, backend, LoopConfig(), ik_model=paper_ik_model)
+    # A peer linked to each server on its own: only the stalled one's link congests.
+    zc = ZenohConfig(mode="peer", connect=(ep_slow + SMALL_TCP_BUFFERS, ep_cmd))
+    node = ControllerNode(loop, NodeConfig(zenoh=zc, server_timeout_s=5.0))
+    got, stalls, replies_s, errors = [], [0], [], []
+    stop = threading.Event()
+
+    def stalling_listener(snap):
+        got.append(snap.seq)
+        if len(got) % STALL_EVERY == 0:
+            stalls[0] += 1
+            until = loop.snapshot().seq + STALL_TICKS
+            # At most 1 s: far below Zenoh's 5 s after which a blocked link is closed.
+            deadline = time.monotonic() + 1.0
+            while loop.snapshot().seq < until and time.monotonic() < deadline:
+                time.sleep(0.005)
+
+    def commands():
+        while not stop.is_set():
+            t0 = time.monotonic()
+            try:
+                cmd.command("state", timeout_s=1.0)
+                replies_s.append(time.monotonic() - t0)
+            except Exception as exc:
+                errors.append(repr(exc))
+            time.sleep(0.02)
+
+    node.start()
+    thread = threading.Thread(target=commands, daemon=True)
+    try:
+        assert slow.wait_for_arms(20.0) and cmd.wait_for_arms(20.0)
+        slow.add_listener(stalling_listener)
+        thread.start()
+        deadline = time.monotonic() + 40.0
+        while len(got) < 1500 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        stop.set()
+        thread.join(5.0)
+        slow.remove_listener(stalling_listener)
+        state = node.state()
+    finally:
+        stop.set()
+        node.stop()
+        slow.close()
+        cmd.close()
+        backend.close()
+    assert len(got) >= 1500 and stalls[0] >= 5, (len(got), stalls)
+    assert got == list(range(got[0], got[0] + len(got))), "a tick was lost or repeated"
+    assert state["states_dropped"] == 0
+    assert not errors, errors[:3]
+    assert len(replies_s) >= 20 and max(replies_s) < 1.0, (len(replies_s), max(replies_s))
 
 
 def test_a_silent_server_stops_the_arms_even_while_its_token_stays(

@@ -39,11 +39,10 @@ def test_record_button_timer_keep_and_discard(clear, tabs):
     wait_for(lambda: rec.active() is None, 10, "the episode to stop")
     page.get_by_text(re.compile("keep or discard")).wait_for(state="visible", timeout=10_000)
     first = rec.get(active.id)
-    # The every-tick key is best effort: with the browser, the UI and serve in one loaded
-    # process Zenoh drops a few states on the way (4 of ~950 in CI); the take counts them.
-    # This test judges the button; tests/recording and `bench record` judge the losses.
+    # The every-tick key is lossless (BLOCK), even with the browser, the UI and serve in one
+    # loaded process (with DROP, CI lost 4 of ~950 ticks here: Zenoh's queue overflowed).
     assert first.status.value == "stopped" and first.frames > 100
-    assert first.dropped <= 0.01 * first.frames, (first.dropped, first.frames)
+    assert first.dropped == 0, (first.dropped, first.frames)
     assert first.file.exists()
 
     page.get_by_role("button", name="Discard", exact=True).click()
