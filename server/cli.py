@@ -21,7 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "users": ("server.commands.users", "add, list, remove accounts and set their roles"),
     "record": ("server.commands.record", "record an episode on a running server"),
     "export": ("server.commands.export", "export recorded episodes (LeRobot v3)"),
-    "replay": ("server.commands.replay", "replay a recorded arm's path on the twin"),
+    "replay": ("server.commands.replay", "replay a recorded arm's path on the twin or a real arm"),
     "controller": ("server.commands.controller", "run the control loop of a cell as a Zenoh node"),
 }
 

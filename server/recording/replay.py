@@ -7,12 +7,15 @@ speed bound, then step the twin by the tick's duration on the loop's clock. The 
 replayed joints (forward kinematics in the workspace frame, as the loop computes it) is
 compared with the recorded TCP at every tick.
 
-Only the twin: the arm is placed at the recorded start pose by teleporting it, which a real
-arm cannot do (a real replay needs an engaged approach move under the watchdog first).
+`replay` is the twin's: it is placed at the recorded start by teleporting it. A robot that
+cannot teleport (`replay_on_robot`, over Zenoh) first gets an approach move at the loop's
+joint speed bound, then the same per-tick commands at the recorded times, a command every
+loop period so that the robot side's watchdog stays fed.
 """
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -61,10 +64,17 @@ class _Fk:
         self._T_ws_world = np.linalg.inv(arm.T_world_workspace)
 
     def position(self, q: np.ndarray) -> np.ndarray:
+        return self.pose(q)[0]
+
+    def pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(position (3,), wxyz (4,)) of the TCP in the workspace frame."""
+        from sim.poses import mat_to_wxyz
+
         self.data.qpos[self._qadr] = q
         self._mj.mj_kinematics(self.model, self.data)
         p = self.data.site_xpos[self._site]
-        return self._T_ws_world[:3, :3] @ p + self._T_ws_world[:3, 3]
+        R = self._T_ws_world[:3, :3] @ self.data.site_xmat[self._site].reshape(3, 3)
+        return self._T_ws_world[:3, :3] @ p + self._T_ws_world[:3, 3], mat_to_wxyz(R)
 
 
 def replay(
@@ -132,4 +142,229 @@ def replay(
         p99_error_m=float(np.percentile(err, 99)) if len(err) else float("nan"),
         path_m=path,
         recorded_m=recorded,
+    )
+
+
+# ---------------------------------------------------------------------------- a real arm
+
+
+@dataclass(frozen=True)
+class RobotReplayResult:
+    """A replay on a robot backend (`replay_on_robot`). approach_s: the approach move's
+    length; approach_peak_rps: the fastest joint speed the robot reported (its joint states'
+    velocities) during it, against approach_bound_rps (the loop's `max_joint_speed_rps`);
+    the rest as `ReplayResult`, the path being the TCP of the joint states the robot
+    reported."""
+
+    robot: str
+    ticks: int
+    duration_s: float
+    wall_s: float
+    approach_s: float
+    approach_peak_rps: float
+    approach_bound_rps: float
+    trajectory_bound_rps: float
+    max_error_m: float
+    mean_error_m: float
+    p99_error_m: float
+    path_m: np.ndarray
+    recorded_m: np.ndarray
+    approach_q: np.ndarray
+
+
+def arm_mismatch(recorded: dict[str, Any], live: Any) -> str | None:
+    """Why the recorded arm (its entry in the episode's cell.json) is not the live cell's arm
+    (a `sim.ArmConfig`), or None: a joint path replays only on the same arm, in the same
+    place."""
+    joints = tuple(recorded.get("joint_names") or ())
+    if joints != tuple(live.joint_names):
+        return f"joints {list(joints)} != the cell's {list(live.joint_names)}"
+    model = recorded.get("model")  # episodes recorded before it was written have none
+    if model is not None and model != live.model:
+        return f"model {model!r} != the cell's {live.model!r}"
+    for name in ("T_world_base", "T_world_workspace"):
+        a, b = np.asarray(recorded.get(name), dtype=float), np.asarray(getattr(live, name))
+        if a.shape != b.shape or not np.allclose(a, b, atol=1e-6):
+            return f"{name} differs from the cell's (the arm stands elsewhere)"
+    return None
+
+
+def check_replayable(
+    episode: Episode, robot: str, recorded_cell: dict[str, Any], cell: Any, config: Any
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The ticks to replay (loop time, joint positions, joint velocity commands, recorded
+    TCP) once the episode's arm matches the cell's and every recorded pose lies inside the
+    arm's box and reach (the loop's own limits, `sim.core`); raises InvalidInputError naming
+    the problem otherwise."""
+    from sim.core import _make_arm
+
+    if robot not in episode.arms:
+        raise NotFoundError(
+            f"robot: {robot!r} was not recorded in this episode (it has {list(episode.arms)})",
+            field="robot",
+        )
+    if robot not in cell.names:
+        raise InvalidInputError(f"robot: {robot!r} is not an arm of the cell {list(cell.names)}")
+    arms = {a.get("name"): a for a in recorded_cell.get("arms", ()) if isinstance(a, dict)}
+    if robot not in arms:
+        raise InvalidInputError(f"episode: its cell.json has no arm {robot!r}")
+    why = arm_mismatch(arms[robot], cell.arm(robot))
+    if why is not None:
+        raise InvalidInputError(f"robot: the episode's {robot} is not the cell's: {why}")
+    track = episode.arms[robot]
+    ok = np.isfinite(track.q).all(axis=1)
+    if ok.sum() < 2:
+        raise InvalidInputError(f"episode: fewer than 2 ticks with joint states of {robot}")
+    idx = np.flatnonzero(ok)
+    fk = _Fk(cell, robot)
+    workspace = _make_arm(cell.arm(robot), config).workspace
+    limits = _joint_limits(fk, cell.arm(robot).joint_names, robot)
+    q_rec = track.q[idx]
+    for n, i in enumerate(idx):
+        q = q_rec[n]
+        for j, (lo, hi) in enumerate(limits):
+            if not lo <= q[j] <= hi:
+                raise InvalidInputError(
+                    f"episode: {robot} tick {i}: joint {j} at {q[j]:.3f} rad is outside its "
+                    f"limits [{lo:.3f}, {hi:.3f}]"
+                )
+        p, wxyz = fk.pose(q)
+        why = workspace.violation(p, wxyz)
+        if why is not None:
+            where = "the start" if n == 0 else f"tick {i}"
+            raise InvalidInputError(f"episode: {robot} at {where}: {why}")
+    cmd = np.nan_to_num(track.cmd[idx], nan=0.0)
+    return episode.loop_time_s[idx], q_rec, cmd, track.tcp_p[idx]
+
+
+def _joint_limits(fk: _Fk, joints: Any, robot: str) -> list[tuple[float, float]]:
+    model = fk.model
+    out = []
+    for j in joints:
+        jnt = model.joint(f"{robot}/{j}")
+        if model.jnt_limited[jnt.id]:
+            out.append((float(model.jnt_range[jnt.id][0]), float(model.jnt_range[jnt.id][1])))
+        else:
+            out.append((-np.inf, np.inf))
+    return out
+
+
+def replay_on_robot(
+    episode: Episode,
+    robot: str,
+    recorded_cell: dict[str, Any],
+    cell: Any,
+    backend: Any,
+    config: Any,
+    *,
+    kp: float = KP,
+    state_timeout_s: float = 3.0,
+    settle_rad: float = 2e-3,
+) -> RobotReplayResult:
+    """Replay `robot`'s recorded joint path on `backend` (a robot that cannot teleport, e.g.
+    `ZenohBackend`) of `cell`, under the limits of `config` (a `sim.LoopConfig`);
+    recorded_cell: the episode's cell.json.
+
+    1. Checks (`check_replayable`): the arm is the cell's, every pose inside its limits.
+    2. Approach: a minimum-jerk joint move from where the arm is to the recorded start, timed
+       so that no joint exceeds `config.max_joint_speed_rps` (plus a P correction, clipped to
+       that bound), then held until every joint is within `settle_rad` of the start.
+    3. The recorded ticks at their recorded times (wall clock): the recorded command plus a P
+       correction toward the recorded joints, clipped to the loop's hard joint speed bound
+       (`max_joint_speed_rps * hard_joint_speed_factor`, what the loop itself commands within).
+
+    A command goes out every `1 / config.rate_hz` s throughout, so the robot side's watchdog
+    stays fed, and stops the arm if this process dies. On any error (a backend fault: stale
+    states, a lost link) and on KeyboardInterrupt the arm gets zero velocity before the
+    exception propagates."""
+    from sim.errors import BackendError
+    from sim.safety import smoothstep, smoothstep_rate
+
+    t_rec, q_rec, cmd, recorded = check_replayable(episode, robot, recorded_cell, cell, config)
+    if hasattr(backend, "wait_for_states") and not backend.wait_for_states(state_timeout_s):
+        raise BackendError(
+            f"backend: no fresh joint states of {robot} within {state_timeout_s} s "
+            f"({backend.fault(robot) if hasattr(backend, 'fault') else 'no state'})"
+        )
+    period = 1.0 / config.rate_hz
+    bound = float(config.max_joint_speed_rps)
+    hard = bound * float(config.hard_joint_speed_factor)
+    fk = _Fk(cell, robot)
+    zero = np.zeros(len(q_rec[0]))
+    wall0 = time.perf_counter()
+    approach_q: list[np.ndarray] = []
+    approach_v: list[float] = []
+    path = np.full((len(q_rec), 3), np.nan)
+
+    def tick(t_next: float) -> None:
+        delay = t_next - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+
+    try:
+        # -- approach ------------------------------------------------------------------
+        q0 = backend.read_state(robot).positions.copy()
+        delta = q_rec[0] - q0
+        peak_rate = smoothstep_rate(0.5)  # the minimum-jerk profile's peak, times dq / T
+        length = max(float(np.abs(delta).max()) * peak_rate / bound, period)
+        t0 = time.perf_counter()
+        settle_deadline = t0 + length + 5.0
+        n = 0
+        while True:
+            now = time.perf_counter()
+            state = backend.read_state(robot)
+            q = state.positions
+            approach_q.append(q.copy())
+            approach_v.append(float(np.abs(state.velocities).max()))
+            s = (now - t0) / length
+            if s >= 1.0 and np.abs(q_rec[0] - q).max() <= settle_rad:
+                break
+            if now > settle_deadline:
+                raise BackendError(
+                    f"replay: {robot} did not reach the recorded start within 5 s after the "
+                    f"approach (off by {np.abs(q_rec[0] - q).max():.4f} rad)"
+                )
+            q_des = q0 + delta * smoothstep(s)
+            v = delta * (smoothstep_rate(s) / length) + kp * (q_des - q)
+            backend.send_joint_velocities(robot, np.clip(v, -bound, bound))
+            n += 1
+            tick(t0 + n * period)
+        # -- the recorded ticks ---------------------------------------------------------
+        rel = t_rec - t_rec[0]
+        start = time.perf_counter()
+        n = 0
+        while True:
+            elapsed = time.perf_counter() - start
+            i = min(int(np.searchsorted(rel, elapsed, side="right")) - 1, len(rel) - 1)
+            q = backend.read_state(robot).positions
+            if np.isnan(path[i]).all():
+                path[i] = fk.position(q)
+            if elapsed >= rel[-1]:
+                break
+            v = cmd[i] + kp * (q_rec[i] - q)
+            backend.send_joint_velocities(robot, np.clip(v, -hard, hard))
+            n += 1
+            tick(start + n * period)
+        backend.send_joint_velocities(robot, zero)
+    except BaseException:
+        with contextlib.suppress(Exception):
+            backend.send_joint_velocities(robot, zero)
+        raise
+    good = np.isfinite(recorded).all(axis=1) & np.isfinite(path).all(axis=1)
+    err = np.linalg.norm(path[good] - recorded[good], axis=1)
+    return RobotReplayResult(
+        robot=robot,
+        ticks=int(good.sum()),
+        duration_s=float(rel[-1]),
+        wall_s=time.perf_counter() - wall0,
+        approach_s=length,
+        approach_peak_rps=max(approach_v, default=0.0),
+        approach_bound_rps=bound,
+        trajectory_bound_rps=hard,
+        max_error_m=float(err.max()) if len(err) else float("nan"),
+        mean_error_m=float(err.mean()) if len(err) else float("nan"),
+        p99_error_m=float(np.percentile(err, 99)) if len(err) else float("nan"),
+        path_m=path,
+        recorded_m=recorded,
+        approach_q=np.array(approach_q),
     )

@@ -79,6 +79,7 @@ def cell_to_dict(cell: Any) -> dict[str, Any]:
                 "keypoints": {k: v.tolist() for k, v in a.keypoints.items()},
                 "joint_names": list(a.joint_names),
                 "home_q": a.home_q.tolist(),
+                "model": a.model,  # what a replay on a real arm checks it against
             }
             for a in cell.arms
         ]
