@@ -38,7 +38,7 @@ from sim.loop_config import LoopConfig
 from sim.safety import SHOULDER_HEIGHT_M, Workspace, check_pose
 from sim.snapshot import LoopSnapshot, RobotSnapshot, snapshot_from_dict
 from sim.thread_priority import raise_thread_priority
-from sim.zenoh_session import ZenohConfig, open_session
+from sim.zenoh_session import ZenohConfig
 
 __all__ = ["ClientConfig", "ControllerClient", "ControllerError"]
 
@@ -125,7 +125,7 @@ class ControllerClient:
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> ControllerClient:
         k = self.keys
-        self._session = s = open_session(self.config.zenoh)
+        self._session = s = _open_session(self.config.zenoh, k)
         try:
             import zenoh
 
@@ -461,3 +461,38 @@ class ControllerClient:
                 if r.alive and r.state is not None:
                     driven.update(r.state.get("arms") or ())
         return [a for a in self.cell.names if a not in driven]
+
+
+def _open_session(config: ZenohConfig, keys: Keys) -> Any:
+    """The server's session, whose router forwards the loop-rate state key with congestion
+    control DROP. The controllers send it with BLOCK (lossless to this session's own
+    listeners); forwarded with BLOCK, a stalled client of the router (another recorder, a
+    debugger stopped at a breakpoint) would make the router wait on that client's link and
+    hold back everything the controllers send here, replies and the decimated state among
+    them (measured: a 3 s stall delayed replies by 2.4 s). Such a client loses ticks
+    instead, and sees the gaps in `seq`."""
+    import zenoh
+
+    from sim.errors import BackendError
+    from sim.zenoh_session import session_config
+
+    zc = session_config(config)
+    try:
+        rules = json.loads(zc.get_json("qos/network"))
+    except Exception:
+        rules = []
+    rules = [
+        *(rules if isinstance(rules, list) else []),
+        {
+            "id": "replica-state-forwarded-drop",
+            "messages": ["put"],
+            "flows": ["egress"],
+            "key_exprs": [keys.state()],
+            "overwrite": {"congestion_control": "drop"},
+        },
+    ]
+    try:
+        zc.insert_json5("qos/network", json.dumps(rules))
+        return zenoh.open(zc)
+    except Exception as exc:
+        raise BackendError(f"zenoh: cannot open a {config.mode} session: {exc}") from None

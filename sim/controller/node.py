@@ -115,6 +115,11 @@ class _Job:
     slow: bool
 
 
+OUTBOX_DEPTH = 1000
+"""Loop-rate states the outbox holds while their put waits (2 s at 500 Hz): a server process
+under load (the browser tests, a saturated machine) can read nothing for more than 0.5 s."""
+
+
 class _Outbox:
     """The publisher threads: each encodes its jobs' state payload and sends it.
 
@@ -125,7 +130,7 @@ class _Outbox:
     appends (it never waits), and when more than `depth` wait the oldest are dropped and
     counted (`dropped`): the bound on how far a stalled subscriber can hold the key back."""
 
-    def __init__(self, send: Any, depth: int = 250, on_job: Any = None) -> None:
+    def __init__(self, send: Any, depth: int = OUTBOX_DEPTH, on_job: Any = None) -> None:
         self._send = send
         self._on_job = on_job
         self._depth = depth

@@ -115,7 +115,7 @@ Zenoh's own queue; the kernel's autotuned buffers hold seconds of them on loopba
 STALL_EVERY, STALL_TICKS = 300, 200
 """The listener stalls every 300 ticks until the loop ran 200 more (at most 1 s): a backlog of
 200 states whatever the loop's rate (more than the link holds, less than the outbox's depth
-of 250)."""
+of 1000)."""
 
 
 def test_a_stalled_listener_gets_every_tick_while_commands_are_answered(
@@ -185,6 +185,66 @@ def test_a_stalled_listener_gets_every_tick_while_commands_are_answered(
     assert state["states_dropped"] == 0
     assert not errors, errors[:3]
     assert len(replies_s) >= 20 and max(replies_s) < 1.0, (len(replies_s), max(replies_s))
+
+
+def test_a_stalled_client_of_the_servers_router_holds_nothing_back(
+    cell, paper_model, paper_ik_model
+):
+    """A third-party recorder, a client of the server's router, stalls 2.5 s on a congested
+    link. The router forwards the every-tick key to it with DROP (its QoS rule): the
+    server's own replies and decimated state keep flowing (forwarded with BLOCK, the router
+    waited on that link: replies 2.4 s late in a 3 s stall), and its own every-tick listener
+    still gets every seq."""
+    from sim.controller.keys import Keys
+    from sim.zenoh_session import open_session
+
+    ep, ep_rec = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
+    listen = (ep, ep_rec + SMALL_TCP_BUFFERS)
+    server = ControllerClient(cell, ClientConfig(zenoh=ZenohConfig(mode="router", listen=listen)))
+    server.start()
+    backend = MujocoBackend(cell, paper_model)
+    loop = ControlLoop(cell, backend, LoopConfig(), ik_model=paper_ik_model)
+    zc = ZenohConfig(mode="client", connect=(ep,))
+    node = ControllerNode(loop, NodeConfig(zenoh=zc, server_timeout_s=30.0))
+    recorder = None
+    stalled = threading.Event()
+    got, slow_at, replies_s = [], [], []
+    try:
+        node.start()
+        assert server.wait_for_arms(20.0)
+        recorder = open_session(ZenohConfig(mode="client", connect=(ep_rec + SMALL_TCP_BUFFERS,)))
+
+        def stalling(sample):
+            if not stalled.is_set():
+                stalled.set()
+                time.sleep(2.5)
+
+        recorder.declare_subscriber(Keys("paper").state(), stalling)
+        server.add_listener(got.append)
+        slow = server._session.declare_subscriber(
+            Keys("paper").state_slow(), lambda s: slow_at.append(time.monotonic())
+        )
+        assert stalled.wait(10.0)
+        end = time.monotonic() + 2.5
+        while time.monotonic() < end:
+            t0 = time.monotonic()
+            server.command("state", timeout_s=1.0)
+            replies_s.append(time.monotonic() - t0)
+            time.sleep(0.02)
+        slow.undeclare()
+        server.remove_listener(got.append)
+        state = node.state()
+    finally:
+        node.stop()
+        if recorder is not None:
+            recorder.close()
+        server.close()
+        backend.close()
+    seqs = [s.seq for s in got]
+    assert len(seqs) > 500 and seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    assert state["states_dropped"] == 0
+    assert max(replies_s) < 0.5, max(replies_s)
+    assert np.diff(slow_at).max() < 0.5, np.diff(slow_at).max()
 
 
 def test_a_silent_server_stops_the_arms_even_while_its_token_stays(

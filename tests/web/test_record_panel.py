@@ -42,7 +42,8 @@ def test_record_button_timer_keep_and_discard(clear, tabs):
     # The every-tick key is lossless (BLOCK), even with the browser, the UI and serve in one
     # loaded process (with DROP, CI lost 4 of ~950 ticks here: Zenoh's queue overflowed).
     assert first.status.value == "stopped" and first.frames > 100
-    assert first.dropped == 0, (first.dropped, first.frames)
+    sent_late = {c: s.get("states_dropped") for c, s in stack.loop.states().items()}
+    assert first.dropped == 0, (first.dropped, first.frames, "outbox dropped", sent_late)
     assert first.file.exists()
 
     page.get_by_role("button", name="Discard", exact=True).click()
