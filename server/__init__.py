@@ -5,6 +5,7 @@ from typing import Any
 from server.errors import (
     ConflictError,
     FitError,
+    ForbiddenError,
     InvalidInputError,
     NotFoundError,
     ServerError,
@@ -15,6 +16,7 @@ from server.settings import LoopSettings, Settings, ZenohSettings, load_settings
 __all__ = [
     "ConflictError",
     "FitError",
+    "ForbiddenError",
     "InvalidInputError",
     "LoopSettings",
     "NotFoundError",

@@ -16,6 +16,7 @@ from fastapi.middleware.cors import CORSMiddleware
 
 from server import runtime as rt
 from server.auth import resolve_token
+from server.hot_routes import HotRoutes
 from server.http_errors import install_error_handlers
 from server.middleware import BodyLimit
 from server.security import Security
@@ -33,14 +34,15 @@ from server.store import Store
 log = logging.getLogger(__name__)
 
 API_PREFIX = "/api/v1"
-# Owned by the capture work; included when present (an explicit list, not a scan).
-OPTIONAL_ROUTERS = ("server.routes.capture", "server.routes.cameras")
+# In the order requests are matched: teleop first, whose routes frontends poll.
 ROUTERS = (
+    "server.routes.teleop",
     "server.routes.workspaces",
     "server.routes.maps",
-    "server.routes.teleop",
     "server.routes.cell",
     "server.routes.recordings",
+    "server.routes.capture",
+    "server.routes.cameras",
 )
 
 
@@ -156,15 +158,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(stream.router, prefix=API_PREFIX)
     for module in ROUTERS:
         app.include_router(importlib.import_module(module).router, prefix=API_PREFIX)
-    for module in OPTIONAL_ROUTERS:
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as exc:
-            if exc.name != module:
-                raise
-            log.info("%s is not installed; its routes are absent", module)
-            continue
-        app.include_router(mod.router, prefix=API_PREFIX)
+    app.add_middleware(HotRoutes, prefix=API_PREFIX)
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,

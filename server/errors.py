@@ -44,6 +44,13 @@ class NotFoundError(ServerError, LookupError):
     code = "not_found"
 
 
+class ForbiddenError(ServerError):
+    """The account's role does not allow the command (403)."""
+
+    status = 403
+    code = "forbidden"
+
+
 class ConflictError(ServerError):
     """The request conflicts with what is stored or running (409): duplicates, too few shared
     keypoints, stale or inadmissible maps, e-stop active."""

@@ -39,8 +39,19 @@ def error_response(
     headers: dict[str, str] | None = None,
     **extra: Any,
 ) -> JSONResponse:
-    body: dict[str, Any] = {"error": {"code": code, "message": message, "field": field, **extra}}
-    return JSONResponse(body, status_code=status, headers=headers)
+    return JSONResponse(
+        error_body(code, message, field, **extra), status_code=status, headers=headers
+    )
+
+
+def error_body(code: str, message: str, field: str | None = None, **extra: Any) -> dict[str, Any]:
+    """The body of every error answer."""
+    return {"error": {"code": code, "message": message, "field": field, **extra}}
+
+
+def unexpected_body(exc: Exception) -> dict[str, Any]:
+    """A 500's body: the exception's type only (the traceback goes to the log)."""
+    return error_body("internal", f"internal error: {type(exc).__name__}")
 
 
 def _loc_field(loc: tuple[Any, ...]) -> str | None:
@@ -114,8 +125,11 @@ def install_error_handlers(app: FastAPI) -> None:
             return error_response(422, "validation_error", "invalid request")
         errors = _best_branch(errors)
         first = errors[0]
-        if any(e.get("type") == "json_invalid" for e in errors):
-            first = next(e for e in errors if e.get("type") == "json_invalid")
+        bad_json = next((e for e in errors if e.get("type") == "json_invalid"), None)
+        if bad_json is not None:  # its location is a character offset, not a field
+            why = (bad_json.get("ctx") or {}).get("error", "")
+            message = f"body: not valid JSON ({why}, at character {bad_json['loc'][-1]})"
+            return error_response(422, "validation_error", message, "body")
         field = _loc_field(tuple(first.get("loc", ())))
         msg = str(first.get("msg", "invalid value"))
         details = [
@@ -152,4 +166,4 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
         log.exception("unexpected error on %s %s", request.method, request.url.path)
-        return error_response(500, "internal", f"internal error: {type(exc).__name__}")
+        return JSONResponse(unexpected_body(exc), status_code=500)

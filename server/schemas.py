@@ -401,9 +401,10 @@ class TeleopStateOut(BaseModel):
         )
 
 
-def state_json(s: TeleopState) -> dict[str, Any]:
-    """The teleop state as JSON-ready dict (also what the stream sends)."""
-    return TeleopStateOut.of(s).model_dump(mode="json")
+def state_message(s: TeleopState) -> str:
+    """The stream's state message: `{"type": "state", ...the teleop state}`, encoded by the
+    model's own serializer in one pass (the stream sends one per reader at its rate)."""
+    return '{"type":"state",' + TeleopStateOut.of(s).model_dump_json()[1:]
 
 
 # health -------------------------------------------------------------------------------------

@@ -9,15 +9,16 @@ own so the bench's GIL never paces them):
 - `load`: `put` plus 4 clients calling `POST /maps/{id}/evaluate` and 2 stream readers;
 - `ui`: `load` plus the operator UI open in one headless Chromium.
 
-Per phase: controller ticks/s and misses/s (from its decimated state key, which the bench
-reads as a bare Zenoh subscriber), tick p99, PUT p50/p99 (client side), target -> joint command
+Per phase: controller ticks/s and misses/s (from its decimated state key, which the bench reads
+as a bare Zenoh subscriber), tick p99, PUT p50/p99 (client side, a keep-alive standard library
+client) beside the same client's GET /healthz (the HTTP stack's floor), target -> joint command
 p50/p99 (the controller's `target_age_ms`: from the sender's stamp to the command it produced;
 over its last 2000 targets), e-stop -> all arms commanded zero (the request's send time to the
-controllers' `estop_sent_s`; and the HTTP round trip), evaluations/s, and the machine floor:
-a process that busy-waits the loop's median tick on the same schedule (SCHED_FIFO like the
+controllers' `estop_sent_s`; and the HTTP round trip), evaluations/s, and the machine floor: a
+process that busy-waits the loop's median tick on the same schedule (SCHED_FIFO like the
 controller) during the same load. `--scale` adds the multi-process run: one primary and 15
-followers split over 2 controllers at 500 Hz. `--in-process` runs the same phases with the
-loop inside serve (the baseline before the controller process).
+followers split over 2 controllers at 500 Hz. `--in-process` runs the same phases with the loop
+inside serve (the baseline before the controller process).
 """
 
 from __future__ import annotations
@@ -68,21 +69,52 @@ def _path(t: float) -> list[float]:
     return [HOME[0] + 0.02 * math.cos(a), HOME[1] + 0.02 * math.sin(a), HOME[2]]
 
 
-def _gen_put(url: str, rate: float, stop: Any, out: Any) -> None:
-    import httpx
+class Http:
+    """A keep-alive HTTP/1.1 client of serve (the standard library's): the latency a lean
+    frontend sees. httpx costs about 2 ms more per request on this machine (measured with
+    both against the same serve), which is the client's time, not the server's."""
 
+    def __init__(self, url: str) -> None:
+        import http.client
+        from urllib.parse import urlsplit
+
+        parts = urlsplit(url)
+        self._conn = http.client.HTTPConnection(parts.hostname, parts.port, timeout=30)
+        self._json = {"Content-Type": "application/json", **AUTH}
+
+    def request(self, method: str, path: str, body: Any = None) -> tuple[int, bytes]:
+        data = None if body is None else json.dumps(body).encode()
+        self._conn.request(method, path, body=data, headers=self._json if data else AUTH)
+        r = self._conn.getresponse()
+        return r.status, r.read()
+
+    def close(self) -> None:
+        self._conn.close()
+
+
+def _gen_put(url: str, rate: float, stop: Any, out: Any) -> None:
+    """PUT targets at `rate`; every tenth period also a GET /healthz, the HTTP stack's floor
+    (the same client, server, middleware and routing, no work)."""
     lat: list[float] = []
-    with httpx.Client(base_url=url, headers=AUTH, timeout=10) as c:
-        period, t0 = 1.0 / rate, time.monotonic()
-        nxt = t0
-        while not stop.is_set():
-            body = {"position": _path(time.monotonic() - t0), "wxyz": list(DOWN)}
+    floor: list[float] = []
+    c = Http(url)
+    period, t0 = 1.0 / rate, time.monotonic()
+    nxt, n = t0, 0
+    while not stop.is_set():
+        body = {"position": _path(time.monotonic() - t0), "wxyz": list(DOWN)}
+        s = time.perf_counter()
+        c.request("PUT", "/api/v1/teleop/primary-target", body)
+        lat.append(time.perf_counter() - s)
+        n += 1
+        if n % 10 == 0:
             s = time.perf_counter()
-            c.put("/api/v1/teleop/primary-target", json=body)
-            lat.append(time.perf_counter() - s)
-            nxt += period
-            time.sleep(max(0.0, nxt - time.monotonic()))
+            c.request("GET", "/healthz")
+            floor.append(time.perf_counter() - s)
+        nxt += period
+        time.sleep(max(0.0, nxt - time.monotonic()))
+    c.close()
     out.put(("put", lat))
+    out.put(("healthz", floor))
 
 
 def _gen_ws(url: str, rate: float, stop: Any, out: Any) -> None:
@@ -283,16 +315,17 @@ def _pct(values: list[float], q: float) -> float | None:
     return float(np.percentile(values, q)) if values else None
 
 
-def _estops(c: Any, watch: Watch | None, n: int) -> dict[str, Any]:
+def _estops(c: Any, url: str, watch: Watch | None, n: int) -> dict[str, Any]:
     rtt, zero = [], []
+    http = Http(url)
     for _ in range(n):
         c.post("/api/v1/teleop/reset")
         c.post("/api/v1/teleop/engage")
         time.sleep(0.2)
         t0 = time.time()
-        r = c.post("/api/v1/teleop/estop")
+        status, _ = http.request("POST", "/api/v1/teleop/estop")
         rtt.append((time.time() - t0) * 1e3)
-        if watch is not None and r.status_code == 200:
+        if watch is not None and status == 200:
             deadline = time.monotonic() + 1.0
             while time.monotonic() < deadline:
                 sent = [s.get("estop_sent_s") or 0 for s in watch.latest.values()]
@@ -320,6 +353,7 @@ def _estops(c: Any, watch: Watch | None, n: int) -> dict[str, Any]:
                     sent.append(json.loads(r.ok.payload.to_bytes())["estop_sent_s"])
             if sent and min(sent) >= t0:
                 link_zero.append((max(sent) - t0) * 1e3)
+    http.close()
     c.post("/api/v1/teleop/reset")
     c.post("/api/v1/teleop/engage")
     return {
@@ -402,18 +436,17 @@ def _phase(name: str, srv: Serve, watch: Watch | None, args: Any, map_id: int) -
             arrival_to_command_ms_p99=first["arrival_to_command_ms_p99"],
         )
         if args.estops > 0 and name != "idle":
-            row.update(_estops(c, watch, args.estops))
+            row.update(_estops(c, srv.url, watch, args.estops))
         if args.floor_s > 0:
             work = (first["tick_p50_ms"] or 0.3) / 1e3
             fifo = 10  # the loop's class in both layouts (controller.sched_fifo_priority)
             row["machine_floor"] = _floor(work, 500.0, args.floor_s, fifo)
     stop.set()
-    results: dict[str, Any] = {"put": [], "eval": 0, "reader": 0, "ws": None}
-    for _ in gens:
+    results: dict[str, Any] = {"put": [], "healthz": [], "eval": 0, "reader": 0, "ws": None}
+    putting = name in ("put", "load", "ui")  # its generator sends two results
+    for _ in range(len(gens) + putting):
         kind, value = out.get(timeout=60)
-        if kind == "put":
-            results["put"] += value
-        elif kind in ("eval", "reader"):
+        if kind in ("put", "healthz", "eval", "reader"):
             results[kind] += value
         else:
             results["ws"] = value
@@ -422,11 +455,14 @@ def _phase(name: str, srv: Serve, watch: Watch | None, args: Any, map_id: int) -
     if browser is not None:
         browser.close()
     put_ms = [v * 1e3 for v in results["put"]]
+    healthz_ms = [v * 1e3 for v in results["healthz"]]
     whole = dt + 3.0 + (args.floor_s if args.floor_s > 0 else 0)
     row.update(
         put_ms_p50=_pct(put_ms, 50),
         put_ms_p99=_pct(put_ms, 99),
         puts=len(put_ms),
+        healthz_ms_p50=_pct(healthz_ms, 50),
+        healthz_ms_p99=_pct(healthz_ms, 99),
         evaluations_per_s=results["eval"] / whole if results["eval"] else 0.0,
         ws=results["ws"],
     )
@@ -580,6 +616,7 @@ def run(args: argparse.Namespace) -> int:
                 r["tick_p99_ms"],
                 r["put_ms_p50"],
                 r["put_ms_p99"],
+                r["healthz_ms_p99"],
                 r["target_to_command_ms_p50"],
                 r["target_to_command_ms_p99"],
                 r.get("estop_to_zero_ms_p50"),
@@ -593,8 +630,8 @@ def run(args: argparse.Namespace) -> int:
         ]
         headers = [
             "phase", "ticks/s", "miss/s", "miss %", "floor %", "tick p99", "PUT p50", "PUT p99",
-            "tgt->cmd p50", "tgt->cmd p99", "estop->0 p50", "estop->0 p99", "estop http p99",
-            "link estop->0 p99", "link estop p99", "eval/s",
+            "healthz p99", "tgt->cmd p50", "tgt->cmd p99", "estop->0 p50", "estop->0 p99",
+            "estop http p99", "link estop->0 p99", "link estop p99", "eval/s",
         ]  # fmt: skip
         print(format_table(headers, rows, f"bench load ({results['mode']}), ms"))
         write_json(args.json, "load", results)  # the scale run below may fail on its own

@@ -120,6 +120,16 @@ def require(needed: Role) -> Any:
     return check
 
 
+def note_target_source(sec: Security, who: Principal, client: str, channel: str) -> None:
+    """Audit a change of who sends the primary target (account, channel, client); the
+    targets themselves are not audited, only the change of their source."""
+    before = sec.target_source_changed(who, client, channel)
+    if before is not None:
+        sec.record(
+            who, client, AuditAction.TARGET_SOURCE, f"{channel} (before: {before or 'none'})"
+        )
+
+
 def command(action: AuditAction, needed: Role = Role.OPERATOR) -> list[Any]:
     """The dependency of a route that moves, stops or changes what drives a robot: the role
     check, and an audit entry with the outcome (refusals included)."""
@@ -135,9 +145,7 @@ def command(action: AuditAction, needed: Role = Role.OPERATOR) -> list[Any]:
             sec.record(who, client, action, detail, outcome="denied")
             raise _forbidden(who, needed)
         if action is AuditAction.TARGET_SOURCE:
-            before = sec.target_source_changed(who, client, "rest")
-            if before is not None:
-                sec.record(who, client, action, f"rest (before: {before or 'none'})")
+            note_target_source(sec, who, client, "rest")
             yield
             return
         try:

@@ -17,14 +17,19 @@ from __future__ import annotations
 import json
 import math
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import anyio
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
-from server.errors import InvalidInputError, ServerError
-from server.routes.deps import ws_principal
-from server.schemas import state_json
+from server.accounts import Role
+from server.audit import AuditAction
+from server.auth import Principal
+from server.errors import ForbiddenError, InvalidInputError, ServerError
+from server.routes.deps import client_address, note_target_source, security_of, ws_principal
+from server.schemas import state_message
+from server.security import Security
 
 router = APIRouter(tags=["stream"])
 
@@ -32,13 +37,15 @@ router = APIRouter(tags=["stream"])
 @router.websocket("/stream")
 async def stream(ws: WebSocket) -> None:
     svc = ws.app.state.services
-    if ws_principal(ws) is None:
+    who = ws_principal(ws)
+    if who is None:
         await ws.close(code=1008, reason="missing or invalid bearer token or session")
         return
     await ws.accept()
+    sender = _Sender(who, security_of(ws), client_address(ws))
     try:
         async with anyio.create_task_group() as tg:
-            tg.start_soon(_receive, ws, svc, tg.cancel_scope)
+            tg.start_soon(_receive, ws, svc, sender, tg.cancel_scope)
             await _send_states(ws, svc)
     except (WebSocketDisconnect, RuntimeError):
         return
@@ -52,7 +59,7 @@ async def _send_states(ws: WebSocket, svc: Any) -> None:
             state = svc.teleop.state()
         else:
             state = await anyio.to_thread.run_sync(svc.teleop.state)
-        await ws.send_text(json.dumps({"type": "state", **state_json(state)}))
+        await ws.send_text(state_message(state))
         next_s += period_s
         delay = next_s - time.monotonic()
         if delay < -period_s:  # fell behind (slow client): skip, do not burst
@@ -61,18 +68,44 @@ async def _send_states(ws: WebSocket, svc: Any) -> None:
         await anyio.sleep(max(0.0, delay))
 
 
-async def _receive(ws: WebSocket, svc: Any, scope: Any) -> None:
+@dataclass(frozen=True)
+class _Sender:
+    """Who sends on a socket (its commands need the operator's role and are audited as the
+    REST routes' are)."""
+
+    who: Principal
+    security: Security
+    client: str
+
+    def check(self, action: AuditAction) -> None:
+        if not self.who.allows(Role.OPERATOR):
+            self.security.record(self.who, self.client, action, "ws", outcome="denied")
+            raise ForbiddenError(
+                f"role: '{self.who.name}' is {self.who.role.value}; this needs operator"
+            )
+
+    async def audited(self, action: AuditAction, detail: str, call: Any, *args: Any) -> None:
+        self.check(action)
+        try:
+            await anyio.to_thread.run_sync(call, *args)
+        except Exception as exc:
+            self.security.record(self.who, self.client, action, detail, outcome=f"failed: {exc}")
+            raise
+        self.security.record(self.who, self.client, action, detail)
+
+
+async def _receive(ws: WebSocket, svc: Any, sender: _Sender, scope: Any) -> None:
     try:
         while True:
             text = await ws.receive_text()
-            reply = await _handle(svc, text)
+            reply = await _handle(svc, sender, text)
             if reply is not None:
                 await ws.send_text(json.dumps(reply))
     except (WebSocketDisconnect, RuntimeError):
         scope.cancel()
 
 
-async def _handle(svc: Any, text: str) -> dict[str, Any] | None:
+async def _handle(svc: Any, sender: _Sender, text: str) -> dict[str, Any] | None:
     kind, seq = None, None
     try:
         try:
@@ -84,22 +117,26 @@ async def _handle(svc: Any, text: str) -> dict[str, Any] | None:
         kind, seq = msg.get("type"), msg.get("seq")
         teleop = svc.teleop
         if kind == "target":
+            sender.check(AuditAction.TARGET_SOURCE)
             seq = _optional_int(msg.get("seq"), "seq")
             stamp = _optional_float(msg.get("stamp_s"), "stamp_s")
             if "position" not in msg:
                 raise InvalidInputError("position: required", field="position")
+            note_target_source(sender.security, sender.who, sender.client, "ws")
             # Publishing is microseconds: inline, no thread hop.
             teleop.set_primary_target(msg["position"], msg.get("wxyz"), seq=seq, stamp_s=stamp)
         elif kind == "gripper":
             robot, closure = msg.get("robot"), msg.get("closure")
             if not isinstance(robot, str):
                 raise InvalidInputError("robot: required, a robot name", field="robot")
-            await anyio.to_thread.run_sync(teleop.set_gripper, robot, closure)
+            detail = f"ws robot={robot} closure={closure}"
+            await sender.audited(AuditAction.GRIPPER, detail, teleop.set_gripper, robot, closure)
         elif kind == "clutch":
             engaged = msg.get("engaged")
             if not isinstance(engaged, bool):
                 raise InvalidInputError("engaged: required, true or false", field="engaged")
-            await anyio.to_thread.run_sync(teleop.engage if engaged else teleop.disengage)
+            action = AuditAction.ENGAGE if engaged else AuditAction.DISENGAGE
+            await sender.audited(action, "ws", teleop.engage if engaged else teleop.disengage)
         else:
             raise InvalidInputError(
                 f"type: {kind!r} is not one of target, gripper, clutch", field="type"

@@ -159,15 +159,12 @@ async def test_generated_token_guards_the_api(tmp_path):
         assert bad.status_code == 401
 
 
-@pytest.mark.parametrize("core_only", [True, False])
-def test_no_loop_no_ui_imports_neither_mujoco_nor_viser(tmp_path, core_only):
-    # The capture routers (another part) import sim, which imports MuJoCo: the core app alone
-    # must not; with them, at least viser and Zenoh stay out.
-    banned = ("mujoco", "viser", "mink", "zenoh") if core_only else ("viser", "zenoh")
+def test_no_loop_no_ui_imports_neither_viser_nor_zenoh(tmp_path):
+    # The capture routers import sim (and so MuJoCo); the UI and the robot link stay out of a
+    # server that runs neither.
+    banned = ("viser", "zenoh")
     code = (
         "import sys, asyncio\n"
-        "import server.app as a\n"
-        f"a.OPTIONAL_ROUTERS = () if {core_only} else a.OPTIONAL_ROUTERS\n"
         "from server.app import create_app\n"
         "from server.settings import load_settings\n"
         f"s = load_settings(data_dir={str(tmp_path)!r}, ui=False, loop=False, demo=False)\n"
