@@ -8,6 +8,7 @@ a worker starts in milliseconds), shared by every app in the process.
 from __future__ import annotations
 
 import atexit
+import contextlib
 import multiprocessing
 import os
 import signal
@@ -21,6 +22,8 @@ import numpy as np
 from server.errors import FitError
 
 _lock = threading.Lock()
+#: The fit workers' nice value (the forkserver inherits serve's raised one).
+FIT_NICE = 0
 _pool: ProcessPoolExecutor | None = None
 _workers = 0
 
@@ -45,21 +48,22 @@ def _get(workers: int) -> ProcessPoolExecutor:
 
 def _worker_init(server_pid: int) -> None:
     """In each worker: die with the server (the worker's parent is the forkserver, which
-    outlives a `kill -9` of the server), then warm up."""
+    outlives a `kill -9` of the server), drop the priority serve's event loop has (a fit is
+    seconds of batch work, never ahead of the host's other processes), then warm up."""
     from server.lifeline import die_with
 
     die_with(server_pid, signal.SIGKILL, grace_s=0.0)
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, 0, FIT_NICE)
     warm()
 
 
 def warm() -> None:
     """Load (or compile) mapping's numba kernels once, so no fit or evaluation waits for the
-    compiler; a no-op when mapping publishes no `warmup`."""
-    import mapping
+    compiler."""
+    from mapping import warmup
 
-    warmup = getattr(mapping, "warmup", None)
-    if callable(warmup):
-        warmup()
+    warmup()
 
 
 def shutdown(wait: bool = True) -> None:

@@ -17,9 +17,12 @@ from pathlib import Path
 from typing import Any
 
 from server.errors import SettingsError
+from sim.thread_priority import raise_thread_priority
 
 SWITCH_INTERVAL_S = 0.0005
 """Python's thread switch interval in serve (see `run`)."""
+EVENT_LOOP_NICE = -10
+"""The nice value of serve's event loop thread where the process may set it (see `run`)."""
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -181,6 +184,10 @@ def run(args: argparse.Namespace) -> int:
     # admission checks: Python's default 5 ms switch interval lets any of them hold a target
     # PUT or an e-stop that long; the controller's loop thread uses the same 0.5 ms.
     sys.setswitchinterval(SWITCH_INTERVAL_S)
+    # The event loop answers the e-stop and the targets: ahead of the host's other normal
+    # processes (and of frontends run beside it), below the controller's SCHED_FIFO loop.
+    # Threads and children started from here inherit it; the fit workers drop it again.
+    raise_thread_priority(None, EVENT_LOOP_NICE)
     try:
         # uvicorn's loop factory: uvloop when installed, like `uvicorn.run`.
         factory = getattr(config, "get_loop_factory", lambda: None)()

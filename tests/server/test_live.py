@@ -149,3 +149,52 @@ def test_twenty_concurrent_clients_mixing_fits_and_evaluations(live_server):
                 assert maps[map_id]["follower"] == res["workspace"]
                 assert maps[map_id]["stale"] is False
     assert len(maps) == 1 + sum(len(r["maps"]) for r in results)
+
+
+def _may_raise_priority() -> bool:
+    """Whether this process may lower a nice value (root or CAP_SYS_NICE), tried on a thread
+    of its own so the test process keeps its priority."""
+    import os
+    import threading
+
+    result = []
+
+    def probe() -> None:
+        tid = threading.get_native_id()
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, -1)
+            result.append(True)
+        except OSError:
+            result.append(False)
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join()
+    return result[0]
+
+
+def test_the_event_loop_runs_ahead_of_the_host_and_fits_do_not(live_server):
+    """serve's event loop thread (the e-stop's and the targets' path) gets nice -10 where the
+    process may set it; the fit workers, started from it, go back to 0."""
+    import os
+
+    import psutil
+
+    from server.commands.serve import EVENT_LOOP_NICE
+    from server.fit_pool import FIT_NICE
+
+    with httpx.Client(base_url=live_server.url, headers=AUTH, timeout=120) as c:
+        c.post("/api/v1/workspaces", json=workspace("left", "left_arm", LEFT))
+        c.post("/api/v1/workspaces", json=workspace("right", "right_arm", RIGHT))
+        r = c.post("/api/v1/maps", json={"primary": "left", "follower": "right"})
+        assert r.status_code == 201, r.text
+    pid = live_server.proc.pid
+    expected = EVENT_LOOP_NICE if _may_raise_priority() else os.getpriority(os.PRIO_PROCESS, 0)
+    assert os.getpriority(os.PRIO_PROCESS, pid) == expected  # the main thread's tid is the pid
+    kids = psutil.Process(pid).children()
+    forkserver = [k for k in kids if "forkserver" in " ".join(k.cmdline())]
+    assert len(forkserver) == 1, [k.cmdline() for k in kids]
+    workers = forkserver[0].children()
+    assert workers
+    for worker in workers:
+        assert os.getpriority(os.PRIO_PROCESS, worker.pid) == FIT_NICE, worker.cmdline()
