@@ -107,7 +107,12 @@ def _on_robot(args: argparse.Namespace, episode: Any, recorded_cell: dict[str, A
     backend = ZenohBackend((args.robot,), zenoh_config(settings.zenoh).for_cell(cell))
     try:
         result = replay_on_robot(
-            episode, args.robot, recorded_cell, cell, backend, loop_config(settings)
+            episode,
+            args.robot,
+            recorded_cell,
+            cell,
+            backend,
+            loop_config(settings, sched_fifo_priority=settings.controller.sched_fifo_priority),
         )
     finally:
         backend.close()  # zero velocity to the arm first

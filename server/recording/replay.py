@@ -286,6 +286,12 @@ def replay_on_robot(
             f"backend: no fresh joint states of {robot} within {state_timeout_s} s "
             f"({backend.fault(robot) if hasattr(backend, 'fault') else 'no state'})"
         )
+    from sim.thread_priority import raise_thread_priority
+
+    # The loop's own class (SCHED_FIFO where allowed, as `replica controller`): a replay
+    # descheduled for longer than the robot side's watchdog (0.1 s) would see the arm stop
+    # and the path fall behind.
+    raise_thread_priority(config.sched_fifo_priority, config.thread_nice)
     period = 1.0 / config.rate_hz
     bound = float(config.max_joint_speed_rps)
     hard = bound * float(config.hard_joint_speed_factor)
