@@ -51,9 +51,9 @@ from sim.poses import (
     transform_point,
 )
 from sim.safety import (
-    SHOULDER_HEIGHT_M,
     SpeedLimiter,
     Workspace,
+    arm_workspace,
     check_pose,
     smoothstep,
     smoothstep_rate,
@@ -731,12 +731,6 @@ class ControlCore:
 
 
 def _make_arm(arm: Any, cfg: LoopConfig) -> _Arm:
-    box = arm.box_or(cfg.workspace_lo_m, cfg.workspace_hi_m)
-    lo, hi = np.array(box.lo_m), np.array(box.hi_m)
-    reach_m = cfg.reach_m if arm.reach_m is None else min(cfg.reach_m, arm.reach_m)
-    T_ws_base = arm.T_workspace_base
-    height = arm.shoulder_m or SHOULDER_HEIGHT_M
-    shoulder = transform_point(T_ws_base, np.array([0.0, 0.0, height]))
     return _Arm(
         name=arm.name,
         role=arm.role,
@@ -744,7 +738,7 @@ def _make_arm(arm: Any, cfg: LoopConfig) -> _Arm:
         T_ws_world=np.linalg.inv(arm.T_world_workspace),
         q_world_ws=mat_to_wxyz(arm.T_world_workspace[:3, :3]),
         q_ws_world=quat_conj_wxyz(mat_to_wxyz(arm.T_world_workspace[:3, :3])),
-        workspace=Workspace(lo=lo, hi=hi, shoulder=shoulder, reach_m=reach_m),
+        workspace=arm_workspace(arm, cfg),
     )
 
 

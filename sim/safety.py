@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from sim.errors import TargetError
-from sim.poses import norm3
+from sim.poses import norm3, transform_point
 
 # Flange of the UR sits this far behind the tcp along the tool axis [m] (gripper length).
 FLANGE_BEHIND_TCP_M = 0.15
@@ -133,3 +134,17 @@ class SpeedLimiter:
         if reason is None:
             reason = "releasing after a limit"
         return self.scale, reason
+
+
+def arm_workspace(arm: Any, cfg: Any) -> Workspace:
+    """The box, reach and shoulder an arm's targets are held to, in its workspace frame: the
+    cell's own values where it gives them, else the loop's defaults (the one rule the loop,
+    the controller's clients and a replay share). `arm`: a `sim.config.ArmConfig`; `cfg`:
+    anything with `workspace_lo_m`, `workspace_hi_m` and `reach_m` (a LoopConfig)."""
+    box = arm.box_or(cfg.workspace_lo_m, cfg.workspace_hi_m)
+    reach_m = cfg.reach_m if arm.reach_m is None else min(cfg.reach_m, arm.reach_m)
+    height = arm.shoulder_m or SHOULDER_HEIGHT_M
+    shoulder = transform_point(arm.T_workspace_base, np.array([0.0, 0.0, height]))
+    return Workspace(
+        lo=np.array(box.lo_m), hi=np.array(box.hi_m), shoulder=shoulder, reach_m=reach_m
+    )

@@ -196,7 +196,7 @@ def check_replayable(
     TCP) once the episode's arm matches the cell's and every recorded pose lies inside the
     arm's box and reach (the loop's own limits, `sim.core`); raises InvalidInputError naming
     the problem otherwise."""
-    from sim.core import _make_arm
+    from sim.safety import arm_workspace
 
     if robot not in episode.arms:
         raise NotFoundError(
@@ -217,7 +217,7 @@ def check_replayable(
         raise InvalidInputError(f"episode: fewer than 2 ticks with joint states of {robot}")
     idx = np.flatnonzero(ok)
     fk = _Fk(cell, robot)
-    workspace = _make_arm(cell.arm(robot), config).workspace
+    workspace = arm_workspace(cell.arm(robot), config)
     limits = _joint_limits(fk, cell.arm(robot).joint_names, robot)
     q_rec = track.q[idx]
     for n, i in enumerate(idx):

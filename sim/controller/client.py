@@ -27,7 +27,6 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
 import orjson
 
 from sim.config import DEFAULT_BOX_HI_M, DEFAULT_BOX_LO_M, CellConfig
@@ -35,7 +34,7 @@ from sim.controller.keys import Keys, close_session, encode_target
 from sim.errors import AdmissionError, SimError, TargetError
 from sim.faults import Fault
 from sim.loop_config import LoopConfig
-from sim.safety import SHOULDER_HEIGHT_M, Workspace, check_pose
+from sim.safety import arm_workspace, check_pose
 from sim.snapshot import LoopSnapshot, RobotSnapshot, snapshot_from_dict
 from sim.thread_priority import raise_thread_priority
 from sim.zenoh_session import ZenohConfig
@@ -93,19 +92,7 @@ class ControllerClient:
         self.config = cfg = config or ClientConfig()
         self.keys = Keys(cfg.cell_key)
         self.id = uuid.uuid4().hex[:12]
-        primary = cell.primary
-        height = primary.shoulder_m or SHOULDER_HEIGHT_M
-        shoulder = (
-            np.linalg.inv(primary.T_world_workspace)
-            @ primary.T_world_base
-            @ np.array([0.0, 0.0, height, 1.0])
-        )[:3]
-        # The primary's own box and reach when the cell file gives them (as ControlCore).
-        box = primary.box_or(cfg.workspace_lo_m, cfg.workspace_hi_m)
-        reach = cfg.reach_m if primary.reach_m is None else min(cfg.reach_m, primary.reach_m)
-        self._workspace = Workspace(
-            lo=np.array(box.lo_m), hi=np.array(box.hi_m), shoulder=shoulder, reach_m=reach
-        )
+        self._workspace = arm_workspace(cell.primary, cfg)  # as the controller checks it
         self._lock = threading.Lock()
         self._remotes: dict[str, _Remote] = {}
         self._lost: str | None = None  # latched CONTROLLER_LOST detail

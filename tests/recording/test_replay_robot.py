@@ -148,8 +148,12 @@ def test_ctrl_c_stops_the_arm_itself(episode_file):
             pytest.fail("the arm never moved")
         proc.send_signal(signal.SIGINT)
         assert proc.wait(20.0) == 130
-        time.sleep(0.1)  # the last states in flight
-        assert np.abs(watch.read_state("right_arm").velocities).max() < 1e-3
+        # Still within 2 s (the states in flight arrive first): well before robot-sim's own
+        # 10 s watchdog could have stopped it.
+        deadline = time.monotonic() + 2.0
+        while np.abs(watch.read_state("right_arm").velocities).max() >= 1e-3:
+            assert time.monotonic() < deadline, watch.read_state("right_arm").velocities
+            time.sleep(0.01)
     finally:
         if proc.poll() is None:
             proc.kill()
