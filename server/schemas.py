@@ -25,6 +25,7 @@ OPTIONS_OF = "x-replica-options-of"  # on options: the named method's keyword op
 EQUALS_PATH = "x-replica-equals-path"  # on a body property: equals this path parameter
 SAME_PRESENCE = "x-replica-same-presence"  # on an array of objects: each property in all or none
 IN_BOX = "x-replica-in-box"  # on a position: inside that role's arm box (GET /api/v1/cell)
+SHOWS_TAGS = "x-replica-shows-tags"  # on a capture form: its frames show a usable tag
 RIGID_ATOL = 1e-4  # as sim.capture.validate_rigid
 
 Coord = Annotated[float, Field(allow_inf_nan=False, ge=-MAX_ABS_POSITION_M, le=MAX_ABS_POSITION_M)]
@@ -96,6 +97,9 @@ def _whole(value: Any) -> Any:
 
 # An integer as JSON Schema means it (strings and booleans still refused).
 WholeInt = Annotated[int, BeforeValidator(_whole)]
+# An image side [px], bounds inside the validator so that they reach the schema even when the
+# type is made optional (`WholeInt | None` with Field bounds documents them as "gt"/"le").
+ImageSide = Annotated[int, Field(gt=0, le=20000), BeforeValidator(_whole)]
 
 # AprilTag 36h11 ids 0..586, written as JSON object keys.
 TAG_ID_PATTERN = r"^(?:[0-9]|[1-9][0-9]|[1-4][0-9]{2}|5[0-7][0-9]|58[0-6])$"

@@ -15,21 +15,22 @@ import os
 import threading
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, File, Form, Path, Query, Response, UploadFile
+from fastapi import APIRouter, Depends, File, Form, Path, Query, Request, Response, UploadFile
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, WithJsonSchema
 
 from server import camera_store as cs
-from server.errors import InvalidInputError, NotFoundError
+from server.errors import ConflictError, InvalidInputError, NotFoundError
 from server.routes.cameras import check_camera_bounds, no_booleans
 from server.routes.deps import ADMIN, AUTH, errors, services
 from server.schemas import (
     PRINCIPAL_POINT,
+    SHOWS_TAGS,
     TAG_ID_PATTERN,
     DistortionIn,
+    ImageSide,
     IntrinsicsIn,
     Name,
     RigidIn,
-    WholeInt,
     documented_as,
 )
 from server.services import Services
@@ -46,7 +47,9 @@ from sim.capture import (
 )
 
 router = APIRouter(prefix="/workspaces", tags=["capture"], dependencies=AUTH)
-WsName = Annotated[str, Path(pattern=NAME_PATTERN, description="Workspace name.")]
+WsName = Annotated[
+    str, Path(pattern=NAME_PATTERN, description="Workspace name.", examples=["left"])
+]
 Svc = Annotated[Services, Depends(services)]
 Num = Annotated[float, Field(allow_inf_nan=False)]
 MAX_FRAMES = 32
@@ -120,8 +123,8 @@ class CameraParamsIn(BaseModel):
     )
     K: IntrinsicsIn
     dist: DistortionIn = Field(default_factory=list)
-    width: WholeInt | None = Field(None, gt=0, le=20000, description="Image width [px].")
-    height: WholeInt | None = Field(None, gt=0, le=20000, description="Image height [px].")
+    width: ImageSide | None = Field(None, description="Image width [px].")
+    height: ImageSide | None = Field(None, description="Image height [px].")
     T_workspace_camera: RigidIn
 
 
@@ -131,23 +134,56 @@ def _form(schema: dict[str, Any], **extra: Any) -> Any:
     return WithJsonSchema({**schema, **extra})
 
 
-_NAME_LIST = {
-    "type": "array",
-    "items": TypeAdapter(Name).json_schema(),
-    "minItems": 1,
-    "maxItems": MAX_FRAMES,
-}
+_NAME_LIST = {"type": "array", "items": TypeAdapter(Name).json_schema(), "maxItems": MAX_FRAMES}
+_SOURCES = ("image", "stream", "twin_camera")
+_CAMERAS = ("camera", "camera_params")
+
+
+_LISTS = ("image", "camera", "twin_camera")  # parts that may be given several times
+
+
+def _only(*given: str) -> dict[str, Any]:
+    """A branch of the form's oneOf: these parts given, the other sources and cameras not.
+
+    On the wire an empty list is no part at all, so a list part counts as given with at
+    least one item and as left out with none (the item counts are said here, not on the
+    properties, which would make `camera: []` "invalid" though it is sent as no part)."""
+    props: dict[str, Any] = {}
+    for p in (*_SOURCES, *_CAMERAS):
+        if p in _LISTS:
+            props[p] = {"minItems": 1} if p in given else {"maxItems": 0}
+        elif p not in given:
+            props[p] = False
+    return {"required": list(given), "properties": props}
+
+
+# Frames come from exactly one source (images, a stream, the twin's cameras); images and a
+# stream need exactly one of camera / camera_params, the twin brings its own cameras.
+FORM_ONE_OF = [
+    _only("twin_camera"),
+    *(_only(src, cam) for src in ("image", "stream") for cam in _CAMERAS),
+]
 # JSON parts: the part's text is a JSON document of this schema (declared by `encoding`).
 CAPTURE_OPENAPI = {
     "requestBody": {
+        "required": True,
         "content": {
             "multipart/form-data": {
+                "schema": {
+                    "oneOf": FORM_ONE_OF,
+                    "examples": [{"twin_camera": ["left_arm/overhead", "left_arm/front"]}],
+                    # The parts (and the path parameter) the rule is about, by role.
+                    SHOWS_TAGS: {
+                        "workspace": "name",
+                        **{p: p for p in (*_SOURCES, *_CAMERAS, "tag_map", "width", "height")},
+                    },
+                },
                 "encoding": {
                     "camera_params": {"contentType": "application/json"},
                     "tag_map": {"contentType": "application/json"},
-                }
+                },
             }
-        }
+        },
     }
 }
 
@@ -335,14 +371,31 @@ def _twin_frames(
         frames = twin.frames(robot, cameras, width, height, joints)
         return frames, twin.tag_map(robot)
     except CaptureError as exc:
+        if exc.field == "robot":
+            # The stored workspace's robot is not an arm of the twin: state, not the form.
+            raise ConflictError(str(exc), field="robot", code="not_a_twin_arm") from None
         raise InvalidInputError(str(exc), field=exc.field) from None
+
+
+_FORM_PARTS = ("camera", "camera_params", "tag_map", "stream", "n_frames", "twin_camera")
+_FORM_PARTS += ("width", "height")
+
+
+async def no_empty_parts(request: Request) -> None:
+    """Refuse an empty text part (`stream=`): the form parser would read it as a part left
+    out, so `stream=` with `twin_camera` would pass where the schema's minLength refuses it.
+    (Starlette caches the parsed form: this reads the one the route gets.)"""
+    form = await request.form()
+    for key, value in form.multi_items():
+        if key in _FORM_PARTS and value == "":
+            raise InvalidInputError(f"{key}: empty part (leave the part out instead)", field=key)
 
 
 @router.post(
     "/{name}/capture",
     operation_id="capture_keypoints",
-    dependencies=ADMIN,
-    responses=errors(404, 422),
+    dependencies=[*ADMIN, Depends(no_empty_parts)],
+    responses=errors(404, 409, 422),
     openapi_extra={"description": __doc__, **CAPTURE_OPENAPI},
 )
 def capture(
@@ -354,7 +407,6 @@ def capture(
             {
                 "type": "array",
                 "items": {"type": "string", "format": "binary"},
-                "minItems": 1,
                 "maxItems": MAX_FRAMES,
             }
         ),
@@ -389,7 +441,7 @@ def capture(
     n_frames: Annotated[int, Form(ge=1, le=MAX_FRAMES, description="Frames from a stream.")] = 5,
     twin_camera: Annotated[
         list[str] | None,
-        _form({"type": "array", "items": {"type": "string", "minLength": 1}, "minItems": 1}),
+        _form({"type": "array", "items": {"type": "string", "minLength": 1}}),
         Form(
             description="Instead of images: render these cameras of the MuJoCo twin (e.g. "
             "`left_arm/overhead`), arms where the loop has them; the tag map "
@@ -427,10 +479,12 @@ def capture(
     else:
         tm = cs.get_tag_map(svc.store, name)
         if tm is None:
-            raise InvalidInputError(
+            # The request is well formed; the stored state lacks what it relies on (409).
+            raise ConflictError(
                 f"tag_map: workspace '{name}' has no tag map (PUT /api/v1/workspaces/{name}/tags"
                 " first, or pass tag_map)",
                 field="tag_map",
+                code="no_tag_map",
             )
     if twin_camera:
         frames, twin_tags = _twin_frames(svc, ws.robot, list(twin_camera), width, height)
@@ -442,10 +496,11 @@ def capture(
     for cam_name in camera or ():
         rec = cs.get_camera(svc.store, cam_name)
         if rec.workspace != name:
-            raise InvalidInputError(
+            raise ConflictError(
                 f"camera: '{cam_name}' is registered for workspace '{rec.workspace}', whose"
                 f" frame its extrinsics are in, not '{name}'",
                 field="camera",
+                code="other_workspace",
             )
         cams.append(rec.camera)
     images = _images(image, stream, n_frames)

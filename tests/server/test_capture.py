@@ -260,6 +260,21 @@ def _bad_cases():
             "exactly one",
         ),
         ("no image", None, {"camera": "top"}, "image", "required"),
+        # An empty part is no "left out": the form parser would read it so.
+        (
+            "empty stream",
+            [("image", ("a.png", _image(), "image/png"))],
+            {"camera": "top", "stream": ""},
+            "stream",
+            "empty part",
+        ),
+        (
+            "empty camera_params",
+            [("image", ("a.png", _image(), "image/png"))],
+            {"camera": "top", "camera_params": ""},
+            "camera_params",
+            "empty part",
+        ),
         (
             "bad stream",
             None,
@@ -305,15 +320,17 @@ def test_bad_input_is_422_and_keypoints_are_untouched(client, case):
 
 def test_other_workspace_camera_unknown_camera_and_missing_tag_map(client):
     files = [("image", ("a.png", _image(), "image/png"))]
+    # What the stored state lacks is a conflict (409), not a malformed form.
     r = _capture(client, files, {"camera": "top"}, ws="right")
-    assert r.status_code == 422 and r.json()["error"]["field"] == "tag_map"
+    assert r.status_code == 409 and r.json()["error"]["field"] == "tag_map", r.text
+    assert r.json()["error"]["code"] == "no_tag_map"
     client.put(
         "/api/v1/workspaces/right/tags", json={"tags": TAGS, "tag_size_m": SIZE}, headers=AUTH
     )
     r = _capture(client, files, {"camera": "top"}, ws="right")
-    assert (
-        r.status_code == 422 and "registered for workspace 'left'" in r.json()["error"]["message"]
-    )
+    err = r.json()["error"]
+    assert r.status_code == 409 and err["code"] == "other_workspace", r.text
+    assert err["field"] == "camera" and "registered for workspace 'left'" in err["message"]
     r = _capture(client, files, {"camera": "nope"})
     assert r.status_code == 404 and r.json()["error"]["field"] == "camera"
     r = _capture(client, files, {"camera": "top"}, ws="nowhere")

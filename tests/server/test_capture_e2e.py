@@ -190,3 +190,16 @@ def test_capture_from_the_twin_cameras(twin, client):
         data={"twin_camera": cams, "camera": "x"},
     )
     assert r.status_code == 422 and r.json()["error"]["field"] == "twin_camera"
+
+
+def test_a_twin_capture_for_a_robot_the_twin_lacks_is_a_conflict(twin, client):
+    r = client.post("/api/v1/workspaces", json={"name": "elsewhere", "robot": "ur10"}, headers=AUTH)
+    assert r.status_code == 201, r.text
+    r = client.post(
+        "/api/v1/workspaces/elsewhere/capture",
+        headers=AUTH,
+        data={"twin_camera": ["left_arm/overhead"]},
+    )
+    err = r.json()["error"]
+    assert r.status_code == 409 and err["code"] == "not_a_twin_arm", r.text
+    assert err["field"] == "robot" and "ur10" in err["message"]

@@ -5,14 +5,17 @@ accepted)."""
 from __future__ import annotations
 
 import copy
+import json
 import re
+from collections.abc import Iterator
 from typing import Any
 
 import pytest
+import requests
 
 from server import schemas
 from tests.server import schema_rules
-from tests.server.conftest import REPO
+from tests.server.conftest import AUTH, REPO, LiveServer
 
 pytestmark = pytest.mark.anyio
 
@@ -25,6 +28,7 @@ HANDLED = {
     schemas.EQUALS_PATH,
     schemas.SAME_PRESENCE,
     schemas.IN_BOX,
+    schemas.SHOWS_TAGS,
 }
 
 
@@ -84,3 +88,91 @@ async def test_a_body_breaking_a_rule_is_refused_and_its_projection_accepted(
     projected = schema_rules.project(schema, copy.deepcopy(body), doc, {})
     r = await cell.request(method.upper(), path, json=projected)
     assert r.status_code == 201, r.text
+
+
+# x-replica-shows-tags: a capture form's frames, rendered by the harness -----------------------
+CAPTURE = "/api/v1/workspaces/{name}/capture"
+TAG_MAP = {"tags": {"7": "seven"}, "tag_size_m": 0.05, "offset_m": [0.0, 0.0, -0.02]}
+# camera_params as a generator draws them: schema-valid, but no tag fits in such an image.
+WILD_PARAMS = {
+    "K": [[900000.0, 5000.0, 19000.0], [0, 3.0, 1.5], [0, 0, 1]],
+    "dist": [0.5, -3.0, 0.01, 0.0, 40.0],
+    "width": 20000,
+    "height": 2,
+    "T_workspace_camera": [[1, 0, 0, 99.0], [0, 1, 0, -99.0], [0, 0, 1, 99.0], [0, 0, 0, 1]],
+}
+STORED = {
+    "name": "side",
+    "workspace": "left",
+    "width": 800,
+    "height": 600,
+    "K": [[700.0, 0, 410.0], [0, 700.0, 290.0], [0, 0, 1]],
+    "dist": [-0.1, 0.02, 0.0, 0.0, 0.0],
+    "T_workspace_camera": [[1, 0, 0, 0.5], [0, -1, 0, 0.2], [0, 0, -1, 1.5], [0, 0, 0, 1]],
+}
+
+
+def _send(url: str, form: dict[str, Any]) -> requests.Response:
+    """A capture form as multipart, the way schemathesis sends one (JSON parts as text)."""
+    files: list[tuple[str, Any]] = []
+    for key, value in form.items():
+        for item in value if isinstance(value, list) else [value]:
+            if isinstance(item, bytes):
+                files.append((key, ("image.png", item, "image/png")))
+            else:
+                text = json.dumps(item) if isinstance(item, dict) else str(item)
+                files.append((key, (None, text)))
+    return requests.post(url, files=files, headers=AUTH, timeout=120)
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
+    server = LiveServer(tmp_path_factory.mktemp("shows-tags") / "data", env={"MUJOCO_GL": "egl"})
+    server.start(timeout_s=120)
+    try:
+        yield server
+    finally:
+        server.stop()
+
+
+@pytest.mark.parametrize(
+    ("form", "field"),
+    [
+        ({"image": [b"not a png"], "camera_params": WILD_PARAMS, "tag_map": TAG_MAP}, "image"),
+        ({"stream": "0", "camera_params": WILD_PARAMS, "tag_map": TAG_MAP}, "stream"),
+        ({"image": [b"", b""], "camera": ["side"]}, "image"),
+        ({"stream": "no-such-file", "camera": ["side", "side"]}, "stream"),
+        ({"twin_camera": ["no/such"], "width": 16, "tag_map": TAG_MAP}, "twin_camera"),
+        # schemathesis's examples phase: every part's example at once, across the oneOf.
+        (
+            {
+                "image": [b"x"],
+                "stream": "0",
+                "camera": ["side"],
+                "camera_params": WILD_PARAMS,
+                "twin_camera": ["left_arm/overhead"],
+            },
+            "twin_camera",
+        ),
+    ],
+    ids=["image+params", "stream+params", "image+stored", "stream+stored", "twin", "all"],
+)
+def test_a_capture_form_projected_onto_shows_tags_is_accepted(
+    served: LiveServer, monkeypatch: pytest.MonkeyPatch, form: dict[str, Any], field: str
+) -> None:
+    monkeypatch.setenv("REPLICA_FUZZ_AUTHORIZATION", AUTH["Authorization"])
+    api = f"{served.url}/api/v1"
+    assert requests.put(f"{api}/workspaces/left/tags", json=TAG_MAP, headers=AUTH).ok
+    r = requests.put(f"{api}/cameras/side", json=STORED, headers=AUTH)
+    assert r.status_code in (200, 201), r.text
+    url = f"{api}/workspaces/left/capture?dry_run=true"
+    r = _send(url, form)
+    assert r.status_code == 422 and r.json()["error"]["field"] == field, r.text
+    doc = requests.get(f"{served.url}/openapi.json", timeout=30).json()
+    schema = doc["paths"][CAPTURE]["post"]["requestBody"]["content"]["multipart/form-data"]
+    projected = schema_rules.project(
+        schema["schema"], copy.deepcopy(form), doc, {"name": "left"}, api
+    )
+    r = _send(url, projected)
+    assert r.status_code == 200, r.text
+    assert r.json()["changes"], r.text
