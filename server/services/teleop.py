@@ -247,8 +247,8 @@ class TeleopService:
         identity map).
 
         Admission: the map must exist (404), link the primary robot's workspace to one of
-        `robot`'s (422), be fresh (409 `map_stale`), not fold (409 `map_not_admissible`) and
-        keep its max gradient within the limit (409 unless `force`).
+        `robot`'s (409 `map_wrong_robot`), be fresh (409 `map_stale`), not fold (409
+        `map_not_admissible`) and keep its max gradient within the limit (409 unless `force`).
         """
         check_name(robot, "robot")
         roles = self.roles()
@@ -305,18 +305,21 @@ class TeleopService:
             raise ConflictError(
                 f"map {map_id}: its workspaces no longer exist", field="map_id", code="map_stale"
             ) from None
+        # Which robots a stored map's workspaces belong to is state (409, like map_stale).
         if fw.robot != robot:
-            raise InvalidInputError(
+            raise ConflictError(
                 f"map_id: map {map_id} maps into workspace '{fw.name}' of robot '{fw.robot}', "
                 f"not of '{robot}'",
                 field="map_id",
+                code="map_wrong_robot",
             )
         primary = self.primary_robot()
         if pw.robot != primary:
-            raise InvalidInputError(
+            raise ConflictError(
                 f"map_id: map {map_id} starts from workspace '{pw.name}' of robot '{pw.robot}', "
                 f"not of the primary '{primary}'",
                 field="map_id",
+                code="map_wrong_robot",
             )
         if record.stale:
             raise ConflictError(

@@ -99,7 +99,8 @@ async def test_map_assignment_rules(cell):
     await cell.post("/api/v1/workspaces", json=workspace("third", "third_arm", RIGHT))
     other = await rdiff_map(cell, follower="third")
     r = await cell.put(f"{T}/followers/right_arm/map", json={"map_id": other})
-    assert r.status_code == 422 and r.json()["error"]["field"] == "map_id"
+    err = r.json()["error"]
+    assert r.status_code == 409 and err["field"] == "map_id" and err["code"] == "map_wrong_robot"
     # Stale maps are refused until refitted.
     await cell.put("/api/v1/workspaces/right/keypoints/red", json={"position": [0.51, 0.2, 1.2]})
     r = await cell.put(f"{T}/followers/right_arm/map", json={"map_id": map_id})

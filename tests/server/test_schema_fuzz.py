@@ -13,6 +13,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
@@ -27,9 +28,10 @@ ROLES = ("observer", "operator", "admin")
 EXAMPLES = int(os.environ.get("REPLICA_FUZZ_EXAMPLES", "100"))
 
 
-def _accounts(data_dir: Path) -> dict[str, str]:
-    """An account and an API token of each role, made in the database before the server
-    starts (as `replica users add` would)."""
+def _accounts(data_dir: Path) -> dict[str, tuple[str, str]]:
+    """An account of each role with two API tokens (one for the run, one for the run of
+    revoke_token), made in the database before the server starts (as `replica users add`
+    would)."""
     app = create_app(load_settings(data_dir=data_dir, ui=False, loop=False, api_token=TOKEN))
     svc, sec = app.state.services, app.state.security
     svc.store.open()
@@ -38,7 +40,9 @@ def _accounts(data_dir: Path) -> dict[str, str]:
         tokens = {}
         for role in ROLES:
             sec.accounts.add(f"fuzz-{role}", role, None)
-            tokens[role] = sec.accounts.create_token(f"fuzz-{role}", "fuzz")[1]
+            tokens[role] = tuple(
+                sec.accounts.create_token(f"fuzz-{role}", label)[1] for label in ("fuzz", "spare")
+            )
         return tokens
     finally:
         sec.close()
@@ -57,6 +61,17 @@ def fuzzed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[LiveServe
         yield server, tokens
     finally:
         server.stop()
+
+
+def cases(report_dir: Path) -> int:
+    """How many requests the run sent (its "N generated")."""
+    n = 0
+    for path in report_dir.glob("*.ndjson"):
+        for line in path.read_text().splitlines():
+            event = json.loads(line).get("ScenarioFinished")
+            if event is not None:
+                n += len(event["recorder"].get("interactions", {}))
+    return n
 
 
 def failures(report_dir: Path) -> Counter[tuple[str, str, int, str]]:
@@ -81,15 +96,9 @@ def failures(report_dir: Path) -> Counter[tuple[str, str, int, str]]:
     return found
 
 
-# Parametrised in this order on purpose: the admin's run deletes and rewrites, so it comes last.
-@pytest.mark.slow
-@pytest.mark.timeout(1800)  # a role's run takes minutes (the default cap is 300 s)
-@pytest.mark.parametrize("role", ROLES)
-def test_schemathesis_finds_no_failure_as_each_role(
-    role: str, fuzzed: tuple[LiveServer, dict], tmp_path: Path
-) -> None:
-    server, tokens = fuzzed
-    report = tmp_path / "report"
+def st_run(
+    server: LiveServer, token: str, report: Path, *select: str
+) -> subprocess.CompletedProcess[str]:
     cmd = [
         str(Path(sys.executable).with_name("st")),
         "run",
@@ -103,10 +112,8 @@ def test_schemathesis_finds_no_failure_as_each_role(
         "--workers",
         "1",
         "--header",
-        f"Authorization: Bearer {tokens[role]}",
-        # Revoking the fuzzing token itself would turn the rest of the run into 401s.
-        "--exclude-operation-id",
-        "revoke_token",
+        f"Authorization: Bearer {token}",
+        *select,
         "--report",
         "ndjson",
         "--report-dir",
@@ -115,11 +122,45 @@ def test_schemathesis_finds_no_failure_as_each_role(
     env = {
         **os.environ,
         "SCHEMATHESIS_HOOKS": "tests.server.schema_rules",
-        "REPLICA_FUZZ_AUTHORIZATION": f"Bearer {tokens[role]}",
+        "REPLICA_FUZZ_AUTHORIZATION": f"Bearer {token}",
         "PYTHONPATH": str(REPO),
     }
-    run = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=3600)
-    found = failures(report)
+    return subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=3600)
+
+
+# Parametrised in this order on purpose: the admin's run deletes and rewrites, so it comes last.
+@pytest.mark.slow
+@pytest.mark.timeout(1800)  # a role's run takes minutes (the default cap is 300 s)
+@pytest.mark.parametrize("role", ROLES)
+def test_schemathesis_finds_no_failure_as_each_role(
+    role: str, fuzzed: tuple[LiveServer, dict], tmp_path: Path
+) -> None:
+    server, tokens = fuzzed
+    main, spare = tokens[role]
+    t0 = time.monotonic()
+    # Every operation; revoke_token after the rest, in a run of its own with the account's
+    # second token: revoking the token a run uses would turn the rest of that run into 401s.
+    runs = [
+        (
+            tmp_path / "all",
+            st_run(server, main, tmp_path / "all", "--exclude-operation-id", "revoke_token"),
+        ),
+        (
+            tmp_path / "revoke",
+            st_run(server, spare, tmp_path / "revoke", "--include-operation-id", "revoke_token"),
+        ),
+    ]
+    found: Counter[tuple[str, str, int, str]] = Counter()
+    for report, _ in runs:
+        found.update(failures(report))
+    by_check = Counter(check for check, *_ in found.elements())
+    # The per-role line of the table in docs/testing.md (shown with -s).
+    print(
+        f"\nschema fuzz {role}: {sum(cases(r) for r, _ in runs)} requests, failures "
+        f"{dict(by_check) or 0}, {time.monotonic() - t0:.0f} s"
+    )
     listing = "\n".join(f"{n} x {k}" for k, n in sorted(found.items(), key=str))
-    assert not found, f"{role}: schemathesis failures\n{listing}\n{run.stdout[-4000:]}"
-    assert run.returncode == 0, run.stdout[-4000:] + run.stderr[-2000:]
+    out = "".join(run.stdout[-3000:] for _, run in runs)
+    assert not found, f"{role}: schemathesis failures\n{listing}\n{out}"
+    for _, run in runs:
+        assert run.returncode == 0, run.stdout[-4000:] + run.stderr[-2000:]
