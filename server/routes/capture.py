@@ -135,6 +135,8 @@ def _form(schema: dict[str, Any], **extra: Any) -> Any:
 
 
 _NAME_LIST = {"type": "array", "items": TypeAdapter(Name).json_schema(), "maxItems": MAX_FRAMES}
+_FORM_PARTS = ("image", "camera", "camera_params", "tag_map", "stream", "n_frames")
+_FORM_PARTS += ("twin_camera", "width", "height")
 _SOURCES = ("image", "stream", "twin_camera")
 _CAMERAS = ("camera", "camera_params")
 
@@ -148,13 +150,15 @@ def _only(*given: str) -> dict[str, Any]:
     On the wire an empty list is no part at all, so a list part counts as given with at
     least one item and as left out with none (the item counts are said here, not on the
     properties, which would make `camera: []` "invalid" though it is sent as no part)."""
-    props: dict[str, Any] = {}
+    # Every part is named in each branch, so that the branch's additionalProperties (which
+    # sees only its own `properties`) refuses unknown parts, as the server does.
+    props: dict[str, Any] = {p: True for p in _FORM_PARTS}
     for p in (*_SOURCES, *_CAMERAS):
         if p in _LISTS:
             props[p] = {"minItems": 1} if p in given else {"maxItems": 0}
         elif p not in given:
             props[p] = False
-    return {"required": list(given), "properties": props}
+    return {"required": list(given), "properties": props, "additionalProperties": False}
 
 
 # Frames come from exactly one source (images, a stream, the twin's cameras); images and a
@@ -377,24 +381,23 @@ def _twin_frames(
         raise InvalidInputError(str(exc), field=exc.field) from None
 
 
-_FORM_PARTS = ("camera", "camera_params", "tag_map", "stream", "n_frames", "twin_camera")
-_FORM_PARTS += ("width", "height")
-
-
-async def no_empty_parts(request: Request) -> None:
-    """Refuse an empty text part (`stream=`): the form parser would read it as a part left
-    out, so `stream=` with `twin_camera` would pass where the schema's minLength refuses it.
-    (Starlette caches the parsed form: this reads the one the route gets.)"""
+async def known_parts(request: Request) -> None:
+    """Refuse an unknown part (as unknown JSON fields are) and an empty text part (`stream=`):
+    the form parser would drop the one and read the other as a part left out, so `stream=`
+    with `twin_camera` would pass where the schema's minLength refuses it. (Starlette caches
+    the parsed form: this reads the one the route gets.)"""
     form = await request.form()
     for key, value in form.multi_items():
-        if key in _FORM_PARTS and value == "":
+        if key not in _FORM_PARTS:
+            raise InvalidInputError(f"{key}: unknown part", field=key)
+        if value == "":
             raise InvalidInputError(f"{key}: empty part (leave the part out instead)", field=key)
 
 
 @router.post(
     "/{name}/capture",
     operation_id="capture_keypoints",
-    dependencies=[*ADMIN, Depends(no_empty_parts)],
+    dependencies=[*ADMIN, Depends(known_parts)],
     responses=errors(404, 409, 422),
     openapi_extra={"description": __doc__, **CAPTURE_OPENAPI},
 )

@@ -5,8 +5,10 @@ A generator that reads only JSON Schema makes "schema-valid" bodies that break a
 (a random 4-vector is almost never a unit quaternion), which the server rightly refuses. Before
 a positive case is sent, `before_call` projects its body onto every rule its body schema
 declares, so "positive" means what the whole document says. The projection is keyed only on
-the extension keywords, never on a route or a field name: a new body with `x-replica-unit-norm`
-is honoured with no change here. Negative cases are sent as generated.
+the extension keywords (and `oneOf`), never on a route or a field name: a new body with
+`x-replica-unit-norm` is honoured with no change here. `x-replica-shows-tags` (a capture
+form's frames show a usable tag) is met by rendering the frames (docs/testing.md). Negative
+cases are sent as generated.
 
 Loaded by schemathesis as a hooks module (`SCHEMATHESIS_HOOKS=tests.server.schema_rules`) or
 by importing it (the pytest fuzz tests).
@@ -15,6 +17,7 @@ by importing it (the pytest fuzz tests).
 from __future__ import annotations
 
 import atexit
+import copy
 import math
 import os
 import shutil
@@ -454,6 +457,8 @@ def before_call(ctx: Any, case: Any, kwargs: dict[str, Any]) -> None:
         return
     if not isinstance(case.body, dict | list):
         return
+    if any(c.mode.is_negative for c in (meta.components or {}).values()):
+        return
     schema = _body_schema(case)
     if schema is None:
         return
@@ -461,7 +466,8 @@ def before_call(ctx: Any, case: Any, kwargs: dict[str, Any]) -> None:
     root = {**case.operation.schema.raw_schema, "x-bundled": schema.get("x-bundled", {})}
     base_url = case.operation.schema.get_base_url()
     path = dict(case.path_parameters or {})
-    case.body = project(schema, case.body, root, path, base_url)
+    # A copy: schemathesis may derive later cases from this one's generated values.
+    case.body = project(schema, copy.deepcopy(case.body), root, path, base_url)
 
 
 # A global hook: registered only when schemathesis loads this module as its hooks module, so

@@ -269,6 +269,13 @@ def _bad_cases():
             "empty part",
         ),
         (
+            "unknown part",
+            [("image", ("a.png", _image(), "image/png"))],
+            {"camera": "top", "detector": "fast"},
+            "detector",
+            "unknown part",
+        ),
+        (
             "empty camera_params",
             [("image", ("a.png", _image(), "image/png"))],
             {"camera": "top", "camera_params": ""},
