@@ -29,6 +29,7 @@ from urllib.parse import quote
 import numpy as np
 import requests
 import schemathesis
+from schemathesis.transport.serialization import Binary
 
 from server.schemas import (
     DISTINCT,
@@ -287,12 +288,14 @@ def _render(cam: Any, tag_map: dict[str, Any]) -> np.ndarray:
     return img
 
 
-def _png(img: np.ndarray) -> bytes:
+def _png(img: np.ndarray) -> Binary:
+    """A PNG file part, as schemathesis holds one: a `Binary` (a str, so the case still
+    validates against `format: binary`; raw bytes would make it count as negative)."""
     import cv2
 
     ok, buf = cv2.imencode(".png", img)
     assert ok
-    return buf.tobytes()
+    return Binary(buf.tobytes())
 
 
 @cache

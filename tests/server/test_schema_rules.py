@@ -10,8 +10,10 @@ import re
 from collections.abc import Iterator
 from typing import Any
 
+import jsonschema_rs
 import pytest
 import requests
+from schemathesis.transport.serialization import Binary
 
 from server import schemas
 from tests.server import schema_rules
@@ -117,8 +119,9 @@ def _send(url: str, form: dict[str, Any]) -> requests.Response:
     files: list[tuple[str, Any]] = []
     for key, value in form.items():
         for item in value if isinstance(value, list) else [value]:
-            if isinstance(item, bytes):
-                files.append((key, ("image.png", item, "image/png")))
+            if isinstance(item, Binary | bytes):
+                data = item.data if isinstance(item, Binary) else item
+                files.append((key, ("image.png", data, "image/png")))
             else:
                 text = json.dumps(item) if isinstance(item, dict) else str(item)
                 files.append((key, (None, text)))
@@ -173,6 +176,12 @@ def test_a_capture_form_projected_onto_shows_tags_is_accepted(
     projected = schema_rules.project(
         schema["schema"], copy.deepcopy(form), doc, {"name": "left"}, api
     )
+    # Still schema-valid: schemathesis revalidates a body a hook changed, and counts an
+    # invalid one as a negative case (which the server must then refuse).
+    validator = jsonschema_rs.Draft202012Validator(
+        {**schema["schema"], "components": doc["components"]}
+    )
+    assert [e.message for e in validator.iter_errors(json.loads(json.dumps(projected)))] == []
     r = _send(url, projected)
     assert r.status_code == 200, r.text
     assert r.json()["changes"], r.text
