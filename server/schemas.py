@@ -336,7 +336,10 @@ class AssignIn(BaseModel):
     model_config = ConfigDict(
         extra="forbid", strict=True, json_schema_extra={"examples": [{"map_id": 1}]}
     )
-    map_id: int | None = Field(description="Map that drives this follower; null for none.")
+    # Bounded like the map id in /maps/{id} (SQLite integers are 64-bit: a larger one was a 500).
+    map_id: Annotated[int, Field(ge=1, le=2**62)] | None = Field(
+        description="Map that drives this follower; null for none."
+    )
     force: bool = Field(False, description="Accept a map steeper than control.max_gradient.")
 
 

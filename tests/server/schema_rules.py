@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import atexit
 import copy
+import json
 import math
 import os
 import shutil
@@ -29,7 +30,8 @@ from urllib.parse import quote
 import numpy as np
 import requests
 import schemathesis
-from schemathesis.transport.serialization import Binary
+from schemathesis.core.parameters import ParameterLocation
+from schemathesis.transport.serialization import Binary, contains_binary
 
 from server.schemas import (
     DISTINCT,
@@ -471,6 +473,21 @@ def before_call(ctx: Any, case: Any, kwargs: dict[str, Any]) -> None:
     path = dict(case.path_parameters or {})
     # A copy: schemathesis may derive later cases from this one's generated values.
     case.body = project(schema, copy.deepcopy(case.body), root, path, base_url)
+    if contains_binary(case.body) and case._meta is not None and valid(schema, root, case.body):
+        # schemathesis revalidates a body a hook changed, but counts any body holding files as
+        # invalid (jsonschema-rs cannot read bytes), which would relabel the case negative.
+        # Validated here instead, file parts as the strings `format: binary` describes; a
+        # projection off the schema is still relabelled (tests/server/test_schema_rules.py).
+        case._meta.clear_dirty(ParameterLocation.BODY)
+        case._sync_validated_hashes()
+
+
+def valid(schema: dict[str, Any], root: dict[str, Any], body: Any) -> bool:
+    """`body` (Binary file parts read as the empty strings they are) against `schema`."""
+    import jsonschema_rs
+
+    full = {**schema, "components": root.get("components", {}), "x-bundled": root["x-bundled"]}
+    return jsonschema_rs.Draft202012Validator(full).is_valid(json.loads(json.dumps(body)))
 
 
 # A global hook: registered only when schemathesis loads this module as its hooks module, so
