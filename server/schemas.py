@@ -95,6 +95,8 @@ def _whole(value: Any) -> Any:
     return value
 
 
+MAX_JSON_INT = 2**53 - 1  # the largest integer every JSON reader holds exactly
+
 # An integer as JSON Schema means it (strings and booleans still refused).
 WholeInt = Annotated[int, BeforeValidator(_whole)]
 # An image side [px], bounds inside the validator so that they reach the schema even when the
@@ -336,8 +338,10 @@ class AssignIn(BaseModel):
     model_config = ConfigDict(
         extra="forbid", strict=True, json_schema_extra={"examples": [{"map_id": 1}]}
     )
-    # Bounded like the map id in /maps/{id} (SQLite integers are 64-bit: a larger one was a 500).
-    map_id: Annotated[int, Field(ge=1, le=2**62)] | None = Field(
+    # Bounded (SQLite integers are 64-bit: a larger one was a 500) to JSON's safe integers,
+    # where a float compares exactly (a generator's 2**62 + 95 passed as "<= 2**62"); a whole
+    # number is an integer, as JSON Schema says (255.0).
+    map_id: Annotated[int, Field(ge=1, le=MAX_JSON_INT), BeforeValidator(_whole)] | None = Field(
         description="Map that drives this follower; null for none."
     )
     force: bool = Field(False, description="Accept a map steeper than control.max_gradient.")
