@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import websockets
 
+from tests.capabilities import os_allows_nice
 from tests.server.conftest import AUTH, LEFT, RIGHT, TOKEN, LiveServer, workspace
 
 
@@ -151,28 +152,6 @@ def test_twenty_concurrent_clients_mixing_fits_and_evaluations(live_server):
     assert len(maps) == 1 + sum(len(r["maps"]) for r in results)
 
 
-def _may_raise_priority() -> bool:
-    """Whether this process may lower a nice value (root or CAP_SYS_NICE), tried on a thread
-    of its own so the test process keeps its priority."""
-    import os
-    import threading
-
-    result = []
-
-    def probe() -> None:
-        tid = threading.get_native_id()
-        try:
-            os.setpriority(os.PRIO_PROCESS, tid, -1)
-            result.append(True)
-        except OSError:
-            result.append(False)
-
-    t = threading.Thread(target=probe)
-    t.start()
-    t.join()
-    return result[0]
-
-
 def test_the_event_loop_runs_ahead_of_the_host_and_fits_do_not(live_server):
     """serve's event loop thread (the e-stop's and the targets' path) gets nice -10 where the
     process may set it; the fit workers, started from it, go back to 0."""
@@ -189,7 +168,9 @@ def test_the_event_loop_runs_ahead_of_the_host_and_fits_do_not(live_server):
         r = c.post("/api/v1/maps", json={"primary": "left", "follower": "right"})
         assert r.status_code == 201, r.text
     pid = live_server.proc.pid
-    expected = EVENT_LOOP_NICE if _may_raise_priority() else os.getpriority(os.PRIO_PROCESS, 0)
+    expected = (
+        EVENT_LOOP_NICE if os_allows_nice(EVENT_LOOP_NICE) else os.getpriority(os.PRIO_PROCESS, 0)
+    )
     assert os.getpriority(os.PRIO_PROCESS, pid) == expected  # the main thread's tid is the pid
     kids = psutil.Process(pid).children()
     forkserver = [k for k in kids if "forkserver" in " ".join(k.cmdline())]

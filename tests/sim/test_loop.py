@@ -26,6 +26,7 @@ from sim.config import (
     arm_at,
 )
 from sim.ik import IkSolver
+from tests.capabilities import os_allows_nice
 
 from .maps import AffineTestMap, scaled_about, shift
 
@@ -349,27 +350,6 @@ def test_backend_failure_stops_and_disengages(make_loop):
     assert s.robots["left_arm"].actual_position is None
 
 
-def _os_allows_nice(nice: int) -> bool:
-    """Whether this process may give one of its threads `nice` (a throwaway thread tries):
-    root in a default container, without CAP_SYS_NICE, may not; a user with RLIMIT_NICE may."""
-    import os
-    import threading
-
-    allowed: list[bool] = []
-
-    def probe() -> None:
-        try:
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
-            allowed.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == nice)
-        except OSError:
-            allowed.append(False)
-
-    t = threading.Thread(target=probe)
-    t.start()
-    t.join()
-    return allowed[0]
-
-
 def test_loop_thread_priority_is_raised_only_for_its_own_thread():
     import os
     import threading
@@ -382,7 +362,7 @@ def test_loop_thread_priority_is_raised_only_for_its_own_thread():
     cell = paper_cell()
     loop = ControlLoop(cell, MujocoBackend(cell), LoopConfig(thread_nice=-5))
     before = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
-    allowed = _os_allows_nice(-5)
+    allowed = os_allows_nice(-5)
     loop.start()
     try:
         deadline = time.monotonic() + 30
