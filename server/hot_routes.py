@@ -105,6 +105,8 @@ class HotRoutes:
         await send({"type": "http.response.body", "body": content})
 
     def _target(self, request: Request, who: Any, body: bytes) -> tuple[int, bytes] | None:
+        if not _is_json(request.headers.get("content-type", "")):
+            return None  # the app reads such a body as no JSON at all (its 422)
         try:
             target = TargetIn.model_validate_json(body)
         except ValidationError:
@@ -138,6 +140,15 @@ def _answer(call: Callable[[], Any]) -> tuple[int, bytes, str | None]:
     except Exception as exc:  # as the app's last handler: logged, never a traceback out
         log.exception("unexpected error on a hot route")
         return 500, orjson.dumps(unexpected_body(exc)), str(exc)
+
+
+def _is_json(content_type: str) -> bool:
+    """As FastAPI decides whether to parse a body as JSON: application/json or
+    application/*+json, parameters ignored."""
+    kind = content_type.split(";", 1)[0].strip().lower()
+    return kind == "application/json" or (
+        kind.startswith("application/") and kind.endswith("+json")
+    )
 
 
 def _principal(request: Request) -> Any:

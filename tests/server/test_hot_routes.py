@@ -4,6 +4,7 @@ errors as the app's own routes, and which of the two answered each request."""
 
 from __future__ import annotations
 
+import orjson
 import pytest
 
 from server.accounts import Role
@@ -82,6 +83,10 @@ async def test_hot_routes_answer_as_the_app_does(tmp_path):
             err = r.json()["error"]
             assert err["code"] == codes[status] and err["field"] == field, r.text
             assert counts() == (2, i), (sent, headers)
+        # A body sent without a JSON content type is no JSON to the app either.
+        r = await c.put(f"{T}/primary-target", content=orjson.dumps(body), headers=op)
+        assert r.status_code == 422, r.text
+        assert counts() == (2, len(passed) + 1)
         as_json = {**op, "Content-Type": "application/json"}
         r = await c.put(f"{T}/primary-target", content=b"{not json", headers=as_json)
         assert r.status_code == 422 and r.json()["error"]["field"] == "body", r.text
