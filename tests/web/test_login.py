@@ -140,7 +140,11 @@ def test_an_operator_drives_and_logout_ends_the_session(clear, browser, stack):
         wait_for(lambda: stack.operator_target() is not None, 10, "a target")
         start = stack.operator_target()
         page.get_by_role("button", name="+z", exact=True).click()
-        wait_for(lambda: stack.operator_target()[2] > start[2] + 1e-4, 10, "the nudge")
+        try:
+            wait_for(lambda: stack.operator_target()[2] > start[2] + 1e-4, 10, "the nudge")
+        except AssertionError as exc:  # what the tab showed (a refusal is a notification)
+            shown = page.locator("body").inner_text()[-1500:]
+            raise AssertionError(f"{exc}; target {stack.operator_target()}; page: {shown}") from exc
         assert np.allclose(stack.operator_target()[:2], start[:2], atol=1e-6)
         close = page.get_by_role("button", name="Close gripper", exact=True)
         wait_for(lambda: close.is_enabled(), 10, "the gripper button")
