@@ -8,6 +8,7 @@ port takes); the gizmo lives in the world, so its poses go through T_world_ws.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -81,6 +82,10 @@ class TargetPosing:
         self._notify = notify
         self._tabs = Tabs(_TabTarget)
         self._ui_target: Pose | None = None
+        # A heartbeat reads the UI's target, compares and re-sends it; a tab's send sets a new
+        # one. Without the lock a heartbeat could re-send the old target just after a nudge,
+        # then take the nudge for another source and stop: the nudge lost.
+        self._send_lock = threading.Lock()
 
     # ----------------------------------------------------------------- building
 
@@ -187,8 +192,9 @@ class TargetPosing:
 
     def send(self, position: np.ndarray, wxyz: np.ndarray) -> None:
         """Send a target for the tab holding control; it is then kept alive (`heartbeat`)."""
-        self.teleop.set_primary_target(position, wxyz)
-        self._ui_target = (np.array(position, float), np.array(wxyz, float))
+        with self._send_lock:
+            self.teleop.set_primary_target(position, wxyz)
+            self._ui_target = (np.array(position, float), np.array(wxyz, float))
 
     def hold(self) -> None:
         """Make where the target is now the UI's own target (on engage)."""
@@ -200,6 +206,10 @@ class TargetPosing:
         """Re-send the UI's own target while engaged: the loop's watchdog stops the arms when
         the primary target goes quiet, and a gizmo held still sends nothing. Only while a tab
         holds control and nobody else (REST, stream) has moved the target since."""
+        with self._send_lock:
+            self._beat(snap)
+
+    def _beat(self, snap: Any) -> None:
         mine = self._ui_target
         if mine is None or not self.config.heartbeat:
             return
