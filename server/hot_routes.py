@@ -34,6 +34,7 @@ from server.errors import ServerError
 from server.http_errors import error_body, unexpected_body
 from server.routes.deps import (
     SAFE_METHODS,
+    bearer_token,
     client_address,
     note_target_source,
     origin_allowed,
@@ -154,12 +155,9 @@ def _is_json(content_type: str) -> bool:
 def _principal(request: Request) -> Any:
     """As `deps.authenticate`, or None where the app must answer (401/403)."""
     header = request.headers.get("authorization")
-    token = None
-    if header is not None:
-        scheme, _, credentials = header.partition(" ")
-        if scheme.lower() != "bearer" or not credentials.strip():
-            return None
-        token = credentials.strip()
+    token = bearer_token(header)
+    if header is not None and token is None:
+        return None  # the app's answer: HTTPBearer leaves it to the cookie or refuses it
     session = None if token else request.cookies.get(SESSION_COOKIE)
     who = principal_of(request, token, session)
     if who is None:

@@ -16,6 +16,7 @@ loop period so that the robot side's watchdog stays fed.
 from __future__ import annotations
 
 import contextlib
+import math
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -77,6 +78,18 @@ class _Fk:
         return self._T_ws_world[:3, :3] @ p + self._T_ws_world[:3, 3], mat_to_wxyz(R)
 
 
+def _path_error(path: np.ndarray, recorded: np.ndarray) -> dict[str, float]:
+    """max, mean and p99 of |path - recorded| [m] (NaN when nothing to compare)."""
+    err = np.linalg.norm(path - recorded, axis=1)
+    if not len(err):
+        return {"max_error_m": math.nan, "mean_error_m": math.nan, "p99_error_m": math.nan}
+    return {
+        "max_error_m": float(err.max()),
+        "mean_error_m": float(err.mean()),
+        "p99_error_m": float(np.percentile(err, 99)),
+    }
+
+
 def replay(
     episode: Episode,
     robot: str,
@@ -131,15 +144,12 @@ def replay(
     finally:
         backend.close()
     good = np.isfinite(recorded).all(axis=1)
-    err = np.linalg.norm(path[good] - recorded[good], axis=1)
     return ReplayResult(
         robot=robot,
         ticks=len(idx),
         duration_s=float(t[-1] - t[0]),
         wall_s=time.perf_counter() - wall0,
-        max_error_m=float(err.max()) if len(err) else float("nan"),
-        mean_error_m=float(err.mean()) if len(err) else float("nan"),
-        p99_error_m=float(np.percentile(err, 99)) if len(err) else float("nan"),
+        **_path_error(path[good], recorded[good]),
         path_m=path,
         recorded_m=recorded,
     )
@@ -197,6 +207,7 @@ def check_replayable(
     arm's box and reach (the loop's own limits, `sim.core`); raises InvalidInputError naming
     the problem otherwise."""
     from sim.safety import arm_workspace
+    from sim.scene import arm_joint_limits
 
     if robot not in episode.arms:
         raise NotFoundError(
@@ -218,7 +229,7 @@ def check_replayable(
     idx = np.flatnonzero(ok)
     fk = _Fk(cell, robot)
     workspace = arm_workspace(cell.arm(robot), config)
-    limits = _joint_limits(fk, cell.arm(robot).joint_names, robot)
+    limits = list(arm_joint_limits(cell.arm(robot)).values())
     q_rec = track.q[idx]
     for n, i in enumerate(idx):
         q = q_rec[n]
@@ -235,18 +246,6 @@ def check_replayable(
             raise InvalidInputError(f"episode: {robot} at {where}: {why}")
     cmd = np.nan_to_num(track.cmd[idx], nan=0.0)
     return episode.loop_time_s[idx], q_rec, cmd, track.tcp_p[idx]
-
-
-def _joint_limits(fk: _Fk, joints: Any, robot: str) -> list[tuple[float, float]]:
-    model = fk.model
-    out = []
-    for j in joints:
-        jnt = model.joint(f"{robot}/{j}")
-        if model.jnt_limited[jnt.id]:
-            out.append((float(model.jnt_range[jnt.id][0]), float(model.jnt_range[jnt.id][1])))
-        else:
-            out.append((-np.inf, np.inf))
-    return out
 
 
 def replay_on_robot(
@@ -357,7 +356,6 @@ def replay_on_robot(
             backend.send_joint_velocities(robot, zero)
         raise
     good = np.isfinite(recorded).all(axis=1) & np.isfinite(path).all(axis=1)
-    err = np.linalg.norm(path[good] - recorded[good], axis=1)
     return RobotReplayResult(
         robot=robot,
         ticks=int(good.sum()),
@@ -367,9 +365,7 @@ def replay_on_robot(
         approach_peak_rps=max(approach_v, default=0.0),
         approach_bound_rps=bound,
         trajectory_bound_rps=hard,
-        max_error_m=float(err.max()) if len(err) else float("nan"),
-        mean_error_m=float(err.mean()) if len(err) else float("nan"),
-        p99_error_m=float(np.percentile(err, 99)) if len(err) else float("nan"),
+        **_path_error(path[good], recorded[good]),
         path_m=path,
         recorded_m=recorded,
         approach_q=np.array(approach_q),

@@ -62,12 +62,18 @@ def principal_of(request: Any, token: str | None, session: str | None) -> Princi
     return sec.auth.session(session)
 
 
+def bearer_token(header: str | None) -> str | None:
+    """The token of an `Authorization: Bearer <token>` header (scheme case-insensitive, one or
+    more spaces); None for no header, another scheme or no token."""
+    scheme, _, token = (header or "").partition(" ")
+    token = token.strip()
+    return token if scheme.lower() == "bearer" and token else None
+
+
 def ws_principal(ws: Any) -> Principal | None:
     """Who a WebSocket is: `Authorization: Bearer`, `?token=` (browsers cannot set headers on
     a WebSocket) or the session cookie, which counts only from a page of this server."""
-    header = ws.headers.get("authorization", "")
-    scheme, _, token = header.partition(" ")
-    token = token if scheme.lower() == "bearer" else ws.query_params.get("token")
+    token = bearer_token(ws.headers.get("authorization")) or ws.query_params.get("token")
     if token:
         return security_of(ws).auth.bearer(token)
     session = ws.cookies.get(SESSION_COOKIE)
@@ -103,11 +109,12 @@ async def authenticate(
 Who = Annotated[Principal, Depends(authenticate)]
 
 
+def forbidden_message(who: Principal, needed: Role) -> str:
+    return f"role: '{who.name}' is {who.role.value}; this needs {needed.value}"
+
+
 def _forbidden(who: Principal, needed: Role) -> HTTPException:
-    return HTTPException(
-        status_code=403,
-        detail=f"role: '{who.name}' is {who.role.value}; this needs {needed.value}",
-    )
+    return HTTPException(status_code=403, detail=forbidden_message(who, needed))
 
 
 def require(needed: Role) -> Any:

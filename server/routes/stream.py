@@ -27,7 +27,13 @@ from server.accounts import Role
 from server.audit import AuditAction
 from server.auth import Principal
 from server.errors import ForbiddenError, InvalidInputError, ServerError
-from server.routes.deps import client_address, note_target_source, security_of, ws_principal
+from server.routes.deps import (
+    client_address,
+    forbidden_message,
+    note_target_source,
+    security_of,
+    ws_principal,
+)
 from server.schemas import state_message
 from server.security import Security
 
@@ -80,9 +86,7 @@ class _Sender:
     def check(self, action: AuditAction) -> None:
         if not self.who.allows(Role.OPERATOR):
             self.security.record(self.who, self.client, action, "ws", outcome="denied")
-            raise ForbiddenError(
-                f"role: '{self.who.name}' is {self.who.role.value}; this needs operator"
-            )
+            raise ForbiddenError(forbidden_message(self.who, Role.OPERATOR))
 
     async def audited(self, action: AuditAction, detail: str, call: Any, *args: Any) -> None:
         self.check(action)
