@@ -39,7 +39,7 @@ from sim.snapshot import LoopSnapshot, RobotSnapshot, snapshot_from_dict
 from sim.thread_priority import raise_thread_priority
 from sim.zenoh_session import ZenohConfig
 
-__all__ = ["ClientConfig", "ControllerClient", "ControllerError"]
+__all__ = ["ClientConfig", "ControllerClient", "ControllerError", "is_newer"]
 
 _ERRORS: dict[str, type[SimError]] = {"TargetError": TargetError, "AdmissionError": AdmissionError}
 
@@ -68,6 +68,17 @@ class ClientConfig:
     workspace_lo_m: tuple[float, float, float] = DEFAULT_BOX_LO_M
     workspace_hi_m: tuple[float, float, float] = DEFAULT_BOX_HI_M
     reach_m: float = LoopConfig.reach_m
+
+
+def is_newer(held: Mapping[str, Any] | None, incoming: Mapping[str, Any]) -> bool:
+    """Whether controller state `incoming` replaces `held`: a later tick of the same controller
+    process (`instance`), or any state of another process of that id (a restart)."""
+    if held is None or held.get("instance") != incoming.get("instance"):
+        return True
+    try:
+        return int(incoming["seq"]) >= int(held["seq"])
+    except (KeyError, TypeError, ValueError):
+        return True
 
 
 class _Remote:
@@ -414,6 +425,11 @@ class ControllerClient:
         snap = snapshot_from_dict(msg)
         with self._lock:
             r = self._remotes.setdefault(cid, _Remote(cid))
+            if not is_newer(r.state, msg):
+                # A decimated state sent before a command's reply can reach Zenoh's callback
+                # thread after the reply: taken, it would undo the command (a reset shown as
+                # still e-stopped).
+                return
             r.state, r.snapshot, r.received_s = dict(msg), snap, time.monotonic()
 
     def _on_alive(self, sample: Any) -> None:

@@ -25,6 +25,7 @@ import logging
 import math
 import threading
 import time
+import uuid
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
@@ -202,6 +203,9 @@ class ControllerNode:
         self.config = config or NodeConfig()
         self.keys = Keys(self.config.cell_key)
         self.id = self.config.controller_id
+        # A restarted controller keeps its id but counts ticks from 0 again: the client orders
+        # the states of one instance by `seq` and takes any state of a new one.
+        self.instance = uuid.uuid4().hex[:12]
         self._command_key = self.keys.command(self.id)
         self._session: Any = None
         self._declared: list[Any] = []
@@ -459,6 +463,7 @@ class ControllerNode:
         return {
             "ok": True,
             "controller": self.id,
+            "instance": self.instance,
             "arms": list(self.loop.arm_names),
             "latency": lat,
             "targets_rejected": self.targets_rejected,

@@ -8,14 +8,15 @@ import threading
 import time
 
 import numpy as np
+import orjson
 import pytest
 
 from server.runtime import free_port
 from sim import ControlLoop, LoopConfig, MujocoBackend
 from sim.config import DOWN_WXYZ, HOME_TCP_M
-from sim.controller.client import ClientConfig, ControllerClient
+from sim.controller.client import ClientConfig, ControllerClient, is_newer
 from sim.controller.node import ControllerNode, NodeConfig, _Job, _Outbox
-from sim.zenoh_session import ZenohConfig
+from sim.zenoh_session import ZenohConfig, open_session
 
 
 def job(seq, replies=(), slow=False):
@@ -353,3 +354,36 @@ def test_two_controllers_reach_a_listener_as_one_cell_at_the_primarys_rate(
     seqs = [s.seq for s in got]
     assert all(b > a for a, b in itertools.pairwise(seqs))
     assert primary_state["controller"] == "c0"
+
+
+def test_is_newer_orders_one_instance_by_tick_and_takes_a_restart():
+    a5, a9 = {"instance": "a", "seq": 5}, {"instance": "a", "seq": 9}
+    assert is_newer(None, a5)
+    assert is_newer(a5, a9) and is_newer(a9, a9)
+    assert not is_newer(a9, a5)
+    # A restarted controller (same id, new instance) counts from 0 again.
+    assert is_newer(a9, {"instance": "b", "seq": 1})
+
+
+def test_a_late_decimated_state_does_not_undo_a_reset(node_and_client):
+    """The failure seen in CI: reset answered, then a decimated state from before it reached
+    the client's subscriber and showed the e-stop again."""
+    node, client = node_and_client
+    client.set_primary_target(np.array(HOME_TCP_M), np.array(DOWN_WXYZ))
+    client.engage()
+    assert client.estop().estop
+    stale = node.state()  # the e-stopped state, as the decimated key sent it
+    assert stale["estop"] is True and stale["instance"] == node.instance
+    assert client.reset().estop is False
+    seen = []
+    with open_session(ZenohConfig(mode="client", connect=node.config.zenoh.connect)) as s:
+        for _ in range(5):
+            s.put(client.keys.state_slow(node.id), orjson.dumps(stale))
+            end = time.monotonic() + 0.02
+            while time.monotonic() < end:
+                seen.append(client.snapshot().estop)
+                time.sleep(0.001)
+        time.sleep(0.1)
+    assert len(seen) > 20 and not any(seen)
+    # The client still takes the controller's own states after it.
+    assert client.states()[node.id]["seq"] > stale["seq"]
