@@ -69,8 +69,8 @@ def start_controller(endpoint: str, cid: str = "far") -> ChildProcess:
     return ChildProcess(args, "controller: ready", name="controller").wait_ready(120)
 
 
-def serve(data_dir, *extra: str) -> LiveServer:
-    server = LiveServer(data_dir, "--no-demo", *extra)
+def serve(data_dir, *extra: str, env: dict[str, str] | None = None) -> LiveServer:
+    server = LiveServer(data_dir, "--no-demo", *extra, env=env)
     server.args.remove("--no-loop")
     return server.start(timeout_s=180)
 
@@ -172,7 +172,13 @@ def test_websocket_input_and_children_die_with_a_killed_serve(tmp_path):
     import psutil
     import websockets
 
-    srv = serve(tmp_path / "data")
+    # Judged here: the stream's input and the children's end. Not the timeouts (their own
+    # tests judge them): this test process paces targets at an ordinary priority beside a fit
+    # worker, and on a loaded machine it may really go quiet for 0.2 s, which the watchdog and
+    # the heartbeat rightly stop.
+    quiet_ok = {"REPLICA_CONTROL__WATCHDOG_TIMEOUT_S": "2.0"}
+    quiet_ok["REPLICA_CONTROLLER__SERVER_TIMEOUT_S"] = "2.0"
+    srv = serve(tmp_path / "data", env=quiet_ok)
     try:
         with httpx.Client(base_url=srv.url, headers=AUTH, timeout=60) as c:
             from tests.server.conftest import LEFT, RIGHT, workspace
