@@ -5,9 +5,13 @@ Screenshots land in artifacts/screenshots/ (git-ignored).
 
 from __future__ import annotations
 
+import contextlib
+import threading
+
 import numpy as np
 import pytest
 
+from mapping.errors import ReplicaError
 from tests.web.conftest import DOWN_WXYZ, screenshot, wait_for
 from tests.web.gizmo import drag_along_axis
 
@@ -143,14 +147,30 @@ def test_estop_stops_the_twin_from_any_tab(clear, tabs):
     stack, (driver, watcher) = clear, tabs
     _gizmo_ready(stack, driver)
     _take_control_and_engage(stack, driver)
-    # A long move (the speed limiter makes it take seconds), so the arms still move when the
-    # e-stop lands.
-    stack.services.teleop.set_primary_target([0.6, -0.15, 1.15], list(DOWN_WXYZ))
-    wait_for(lambda: stack.snapshot().robots["left_arm"].speed_mps > 0.02, 10, "the arm to move")
-    # The watching tab holds no control, yet its e-stop works.
-    assert not stack.ui.control.may_command(watcher.client_id)
-    watcher.get_by_role("button", name="E-STOP", exact=True).click()
-    wait_for(lambda: stack.snapshot().estop, 5, "the e-stop")
+    # A long move (the speed limiter makes it take seconds), streamed the way a REST frontend
+    # streams it (one target alone would let the 0.2 s watchdog stop the arms first), so the
+    # arms still move when the e-stop lands.
+    streaming = threading.Event()
+
+    def stream() -> None:
+        while not streaming.wait(0.02):
+            with contextlib.suppress(ReplicaError):  # refused once the e-stop latched
+                stack.services.teleop.set_primary_target([0.6, -0.15, 1.15], list(DOWN_WXYZ))
+
+    frontend = threading.Thread(target=stream, name="test-frontend", daemon=True)
+    frontend.start()
+    try:
+        speed = lambda: stack.snapshot().robots["left_arm"].speed_mps  # noqa: E731
+        wait_for(lambda: speed() > 0.02, 10, "the arm to move")
+        # The watching tab holds no control, yet its e-stop works.
+        assert not stack.ui.control.may_command(watcher.client_id)
+        before = stack.snapshot()
+        assert before.engaged and before.fault is None, before.fault  # still driven
+        watcher.get_by_role("button", name="E-STOP", exact=True).click()
+        wait_for(lambda: stack.snapshot().estop, 5, "the e-stop")
+    finally:
+        streaming.set()
+        frontend.join(5)
 
     # The twin runs in the controller process: its measured state comes with the snapshot.
     def still() -> bool:
