@@ -25,13 +25,20 @@ for _ in $(seq "$(nproc)"); do
   python3 -c "$burn" &
   burners+=("$!")
 done
-trap 'kill "${burners[@]}" 2>/dev/null || true' EXIT
+run=""
+# A stopped stress run stops everything it started: the burners and the suite's whole group.
+trap 'kill "${burners[@]}" 2>/dev/null || true; [ -z "$run" ] || kill -- "-$run" 2>/dev/null || true' EXIT
+trap 'exit 130' INT TERM
 echo "stress.sh: $runs runs of the default suite beside $(nproc) busy processes; logs in $logs"
 for i in $(seq "$runs"); do
   start=$(date +%s)
-  if REPLICA_TEST_IMAGE=0 bash scripts/test.sh "$@" >"$logs/run-$i.log" 2>&1; then
+  REPLICA_TEST_IMAGE=0 setsid bash scripts/test.sh "$@" >"$logs/run-$i.log" 2>&1 &
+  run=$!
+  if wait "$run"; then
+    run=""
     echo "run $i passed in $(($(date +%s) - start)) s: $(tail -n 1 "$logs/run-$i.log")"
   else
+    run=""
     echo "run $i FAILED after $(($(date +%s) - start)) s (log: $logs/run-$i.log):"
     grep -E '^(FAILED|ERROR) ' "$logs/run-$i.log" || tail -n 5 "$logs/run-$i.log"
     exit 1
