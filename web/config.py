@@ -28,7 +28,8 @@ class UIConfig:
     gil_switch_interval_s: when set, `sys.setswitchinterval` while the UI runs (restored on
         stop): a shorter interval hands the GIL back to the control loop's thread sooner
         when the UI's threads are busy (Python's default is 5 ms, longer than a 500 Hz tick).
-    heartbeat: while engaged, re-send the target the controlling tab set at `pose_rate_hz`
+    heartbeat: while engaged, re-send the target the controlling tab set at `pose_rate_hz`,
+        from a thread of its own at a raised priority (not behind the scene's posing)
         (the loop's watchdog stops the arms when the target goes quiet longer than its
         timeout; the heartbeat stops when the tab leaves or another source moves the target).
     """

@@ -25,6 +25,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from sim.controller.client import HEARTBEAT_FIFO_PRIORITY
+from sim.thread_priority import raise_thread_priority
 from web.access import TabAccess
 from web.command_panel import CommandPanel
 from web.config import UIConfig
@@ -101,6 +103,7 @@ class OperatorUI:
         self._scene: SceneView | None = None
         self._server: viser.ViserServer | None = None
         self._thread: threading.Thread | None = None
+        self._beat_thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._worker: ThreadPoolExecutor | None = None
         self._lock = threading.RLock()
@@ -199,6 +202,10 @@ class OperatorUI:
             self.follower_maps.start(self._worker)
             self._thread = threading.Thread(target=self._run, name="ui-pose", daemon=True)
             self._thread.start()
+            self._beat_thread = threading.Thread(
+                target=self._beat, name="ui-heartbeat", daemon=True
+            )
+            self._beat_thread.start()
         except BaseException:
             self.stop()
             raise
@@ -210,6 +217,9 @@ class OperatorUI:
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
+        if self._beat_thread is not None:
+            self._beat_thread.join(timeout=5.0)
+            self._beat_thread = None
         self.follower_maps.stop()
         if self._worker is not None:
             self._worker.shutdown(wait=False, cancel_futures=True)
@@ -339,7 +349,6 @@ class OperatorUI:
                     self.stats.pose_ticks += 1
                     self.stats.pose_s_total += dt
                     self.stats.pose_s_max = max(self.stats.pose_s_max, dt)
-                self.targets.heartbeat(snap)
                 if tick % status_every == 0:
                     self._refresh_all(snap)
                     self.follower_maps.watch(snap)
@@ -354,6 +363,22 @@ class OperatorUI:
                 next_t = time.monotonic()
                 delay = 0.0
             self._stop.wait(max(0.0, delay))
+
+    def _beat(self) -> None:
+        # Its own thread, at the controller heartbeat's priority: posing the scene takes
+        # milliseconds to tens of them on a loaded machine, and a heartbeat queued behind it
+        # for the watchdog's 0.2 s stops the arms under the operator's hand.
+        fifo, _ = raise_thread_priority(HEARTBEAT_FIFO_PRIORITY, None)
+        if not fifo:
+            raise_thread_priority(None, -10)
+        period = 1.0 / self.config.pose_rate_hz
+        while not self._stop.wait(period):
+            try:
+                self.targets.heartbeat(self.teleop.snapshot())
+            except Exception:
+                self.stats.errors += 1
+                if self.stats.errors <= 5 or self.stats.errors % 100 == 0:
+                    log.exception("ui: heartbeat failed")
 
     # ----------------------------------------------------------------- refreshing
 

@@ -134,15 +134,18 @@ def test_ctrl_c_stops_the_arm_itself(episode_file):
     is 10 s here, so an arm that is still at once was stopped by the replay's zero."""
     sim, ep = start_robot_sim("--command-timeout-s", "10")
     displace(ep, 2.0)
-    # The watcher first, and a slow approach (~1 rad at 0.4 rad/s: ~4.7 s, ~2.9 s of it above
-    # 0.2 rad/s): the replay runs at SCHED_FIFO, this test at an ordinary priority, and
-    # under load a watcher opened after the replay started saw the arm move only once the
-    # whole replay (a 1.9 s approach) was nearly over, and the SIGINT came after its end.
-    watch = watcher(ep)
+    watch = watcher(ep)  # before the replay starts, so its approach is seen from the start
     cmd = [sys.executable, "-m", "server.cli", "replay", str(episode_file), "--robot"]
     cmd += ["right_arm", "--backend", "zenoh", "--zenoh-connect", ep]
-    env = {**ENV, "REPLICA_CONTROL__MAX_JOINT_SPEED_RPS": "0.4"}
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    # Ctrl-C in a terminal: SIGINT at its default. A suite started in the background by a
+    # non-interactive shell (`cmd &`) inherits SIGINT ignored, and so would the replay.
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env=ENV,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     try:
         deadline = time.monotonic() + 60.0
         while time.monotonic() < deadline:  # the approach has begun

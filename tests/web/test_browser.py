@@ -37,7 +37,11 @@ def _take_control_and_engage(stack, page):
     engage = page.get_by_role("button", name="Engage", exact=True)
     wait_for(lambda: engage.is_enabled(), 10, "Engage to be enabled")
     engage.click()
-    wait_for(lambda: stack.snapshot().engaged, 10, "the loop to engage")
+    try:
+        wait_for(lambda: stack.snapshot().engaged, 10, "the loop to engage")
+    except AssertionError as exc:  # a fault (a refusal shows as a notification in the tab)
+        shown = page.locator("body").inner_text()[-1500:]
+        raise AssertionError(f"{exc}; fault {stack.snapshot().fault!r}; page: {shown}") from exc
     # The engage blend (1 s) moves every target from where its arm stood to the live one.
     wait_for(
         lambda: stack.snapshot().loop_time_s > 0 and _blend_done(stack), 10, "the engage blend"
