@@ -60,16 +60,6 @@ def _read(path: Path) -> str:
     return token
 
 
-def token_matches(expected: str, authorization: str | None) -> bool:
-    """Constant-time check of an `Authorization: Bearer <token>` header value."""
-    if not authorization:
-        return False
-    scheme, _, given = authorization.partition(" ")
-    if scheme.lower() != "bearer":
-        return False
-    return hmac.compare_digest(given.strip().encode(), expected.encode())
-
-
 # principals, sessions, login limits ---------------------------------------------------------
 SESSION_COOKIE = "replica_session"
 # Account tokens and sessions are looked up in the database at most this often per secret:

@@ -3,9 +3,12 @@
 
 from __future__ import annotations
 
+import time
+
 import pytest
 
 from server.accounts import Accounts, Role, verify_password
+from server.auth import LoginLimiter
 from tests.server.conftest import AUTH, LEFT, RIGHT, api, make_settings, workspace
 
 pytestmark = pytest.mark.anyio
@@ -150,13 +153,19 @@ async def test_login_session_cookie_origin_and_logout(tmp_path):
             assert r.status_code == 403 and "origin" in r.json()["error"]["message"]
         here = {"Origin": "http://replica"}
         assert (await c.post("/api/v1/teleop/engage", headers=here)).status_code == 200
+        secret = c.cookies["replica_session"]
         assert (await c.post("/api/v1/logout", headers=here)).status_code == 204
         assert (await c.get("/api/v1/teleop/state")).status_code == 401
+        # The old cookie sent again at once (a browser that kept it): refused, not served from
+        # the 2 s cache of looked-up secrets.
+        c.cookies.clear()
+        old = {"Cookie": f"replica_session={secret}"}
+        assert (await c.get("/api/v1/teleop/state", headers=old)).status_code == 401
+        # Forgetting a secret that was never cached is no error (two logouts at once).
+        c.app.state.security.auth.forget("never-looked-up")
 
 
 async def test_the_session_expires(tmp_path):
-    import time
-
     async with api(make_settings(tmp_path, session_ttl_s=1.0), headers={}) as c:
         c.app.state.security.accounts.add("olga", "observer", PASSWORD)
         await c.post("/api/v1/login", json={"name": "olga", "password": PASSWORD})
@@ -180,6 +189,25 @@ async def test_failed_logins_are_rate_limited_per_client(tmp_path):
         r = await c.post("/api/v1/login", json={"name": "olga", "password": PASSWORD})
         assert r.status_code == 429 and r.json()["error"]["code"] == "too_many_requests"
         assert 1 <= int(r.headers["retry-after"]) <= 60
+
+
+def test_the_login_limiter_counts_the_window_from_the_oldest_failure_and_a_login_clears_it():
+    limiter = LoginLimiter(max_failures=2, window_s=60.0)
+    limiter.failed("10.0.0.1")
+    assert limiter.retry_after_s("10.0.0.1") == 0.0  # one failure of two allowed
+    limiter.failed("10.0.0.1")
+    assert 30.0 < limiter.retry_after_s("10.0.0.1") <= 60.0
+    assert limiter.retry_after_s("10.0.0.2") == 0.0  # per client
+    limiter.succeeded("10.0.0.1")
+    limiter.failed("10.0.0.1")  # counted from zero again
+    assert limiter.retry_after_s("10.0.0.1") == 0.0
+    # The oldest failure still in the window decides when the client may retry: at most
+    # 0.5 - 0.3 s after the second failure (0 once the first has left the window).
+    short = LoginLimiter(max_failures=2, window_s=0.5)
+    short.failed("10.0.0.3")
+    time.sleep(0.3)
+    short.failed("10.0.0.3")
+    assert short.retry_after_s("10.0.0.3") <= 0.2
 
 
 def test_passwords_are_scrypt_hashes(tmp_path):

@@ -167,6 +167,9 @@ def test_stale_states_fault_past_the_timeout_then_recover_with_a_new_robot_side(
     # Stale once older than state_timeout_s, judged on the backend's own clock.
     fault = backend.fault("right_arm")
     assert fault.startswith("right_arm: joint states stale (") and "> 2000 ms" in fault
+    # The age it reports is the states' age in ms: past the timeout, not absurd.
+    age_ms = float(fault.split("stale (", 1)[1].split(" ms", 1)[0])
+    assert 2000 <= age_ms < 60_000, fault
     with pytest.raises(BackendError, match="right_arm: joint states stale"):
         backend.read_state("right_arm")
     before = backend.health().robots[1]
@@ -284,15 +287,32 @@ def test_a_sequence_gap_is_a_fault_until_states_flow_again(raw_link):
     with pytest.raises(BackendError, match="sequence gap"):
         backend.read_state("right_arm")
     assert backend.health().robots[0].states_lost == 3
+    assert backend.health().robots[0].last_error == backend.fault("right_arm")
 
-    while backend.fault("right_arm") is not None:
-        seq += 1
-        put_state(raw, UR_JOINT_NAMES, q, seq)
-        time.sleep(0.002)
-        assert time.monotonic() - t_gap < 30.0
+    def flow_again(since: float) -> None:
+        nonlocal seq
+        while backend.fault("right_arm") is not None:
+            seq += 1
+            put_state(raw, UR_JOINT_NAMES, q, seq)
+            time.sleep(0.002)
+            assert time.monotonic() - since < 30.0
+
+    flow_again(t_gap)
     # Held for state_timeout_s after the gap arrived, which is after it was sent.
     assert time.monotonic() - t_gap >= RAW_TIMEOUT_S
     backend.read_state("right_arm")
+    # One state lost is a gap too, and the losses add up.
+    seq += 2
+    put_state(raw, UR_JOINT_NAMES, q, seq)
+    wait_until(lambda: backend.fault("right_arm") is not None, 10.0)
+    assert "sequence gap: 1 joint states lost" in backend.fault("right_arm")
+    assert backend.health().robots[0].states_lost == 4
+    flow_again(time.monotonic())
+    # The same seq again is no gap: the sender restarted (or repeats itself).
+    put_state(raw, UR_JOINT_NAMES, q, seq)
+    wait_until(lambda: backend.fault("right_arm") is not None, 10.0)
+    assert f"sequence restarted ({seq} -> {seq})" in backend.fault("right_arm")
+    assert backend.health().robots[0].states_lost == 4
 
 
 def test_no_state_yet_is_a_fault_naming_the_key(raw_link):
