@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import threading
 
-__all__ = ["raise_thread_priority"]
+__all__ = ["HEARTBEAT_FIFO_PRIORITY", "raise_heartbeat_priority", "raise_thread_priority"]
 
 
 def raise_thread_priority(fifo: int | None, nice: int | None) -> tuple[bool | None, bool | None]:
@@ -28,3 +28,17 @@ def raise_thread_priority(fifo: int | None, nice: int | None) -> tuple[bool | No
         except (PermissionError, OSError, AttributeError):
             got_nice = False
     return got_fifo, got_nice
+
+
+HEARTBEAT_FIFO_PRIORITY = 10
+"""SCHED_FIFO priority of heartbeat threads: the controllers' loop threads' class."""
+
+
+def raise_heartbeat_priority() -> bool:
+    """For a thread that keeps a 0.2 s watchdog fed (~20 us of Python every few tens of ms):
+    on a saturated machine a normal thread can wait that long for a core. SCHED_FIFO where
+    the process may, else nice -10. Returns whether it got SCHED_FIFO."""
+    fifo, _ = raise_thread_priority(HEARTBEAT_FIFO_PRIORITY, None)
+    if not fifo:
+        raise_thread_priority(None, -10)
+    return bool(fifo)

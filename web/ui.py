@@ -25,8 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from sim.controller.client import HEARTBEAT_FIFO_PRIORITY
-from sim.thread_priority import raise_thread_priority
+from sim.thread_priority import raise_heartbeat_priority
 from web.access import TabAccess
 from web.command_panel import CommandPanel
 from web.config import UIConfig
@@ -365,12 +364,10 @@ class OperatorUI:
             self._stop.wait(max(0.0, delay))
 
     def _beat(self) -> None:
-        # Its own thread, at the controller heartbeat's priority: posing the scene takes
-        # milliseconds to tens of them on a loaded machine, and a heartbeat queued behind it
-        # for the watchdog's 0.2 s stops the arms under the operator's hand.
-        fifo, _ = raise_thread_priority(HEARTBEAT_FIFO_PRIORITY, None)
-        if not fifo:
-            raise_thread_priority(None, -10)
+        # Its own thread: posing the scene takes milliseconds to tens of them on a loaded
+        # machine, and a heartbeat queued behind it for the watchdog's 0.2 s stops the arms
+        # under the operator's hand.
+        raise_heartbeat_priority()
         period = 1.0 / self.config.pose_rate_hz
         while not self._stop.wait(period):
             try:

@@ -36,7 +36,7 @@ from sim.faults import Fault
 from sim.loop_config import LoopConfig
 from sim.safety import arm_workspace, check_pose
 from sim.snapshot import LoopSnapshot, RobotSnapshot, snapshot_from_dict
-from sim.thread_priority import raise_thread_priority
+from sim.thread_priority import raise_heartbeat_priority
 from sim.zenoh_session import ZenohConfig
 
 __all__ = ["ClientConfig", "ControllerClient", "ControllerError", "is_newer"]
@@ -46,10 +46,6 @@ _ERRORS: dict[str, type[SimError]] = {"TargetError": TargetError, "AdmissionErro
 
 class ControllerError(SimError):
     """A controller refused a command, or did not answer."""
-
-
-HEARTBEAT_FIFO_PRIORITY = 10
-"""SCHED_FIFO priority of the heartbeat thread: the controllers' loop threads' class."""
 
 
 @dataclass(frozen=True)
@@ -402,12 +398,7 @@ class ControllerClient:
 
     # ------------------------------------------------------------------ internals
     def _beat(self) -> None:
-        # The controllers stop the arms after 0.2 s without a heartbeat: on a saturated
-        # machine a normal thread can wait that long for a core. SCHED_FIFO where the process
-        # may (it runs ~20 us of Python every 50 ms), else a nice value above the rest.
-        fifo, _ = raise_thread_priority(HEARTBEAT_FIFO_PRIORITY, None)
-        if not fifo:
-            raise_thread_priority(None, -10)
+        raise_heartbeat_priority()  # the controllers stop the arms after 0.2 s without one
         key = self.keys.heartbeat
         period = self.config.heartbeat_period_s
         while not self._stop.wait(period):
