@@ -65,8 +65,8 @@ class Store:
             return False
         try:
             with self.read() as conn:
-                conn.execute("SELECT 1").fetchone()
-        except sqlite3.Error:
+                conn.execute("SELECT count(*) FROM sqlite_master").fetchone()
+        except (sqlite3.Error, ServerError):  # a broken or vanished file is an answer: no
             return False
         return True
 
@@ -112,9 +112,9 @@ class Store:
             return conn
         if not create and not self.path.exists():
             raise ServerError(f"store: database {self.path} disappeared")
-        conn = sqlite3.connect(
-            self.path, isolation_level=None, check_same_thread=False, timeout=BUSY_TIMEOUT_MS / 1e3
-        )
+        # Autocommit (isolation_level None): transactions are only the explicit BEGINs above.
+        # Not bound to this thread: close() closes every thread's connection.
+        conn = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
         conn.row_factory = sqlite3.Row
         conn.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
         conn.execute("PRAGMA foreign_keys = ON")

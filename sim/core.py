@@ -303,6 +303,13 @@ class ControlCore:
     def feedforward(self) -> bool:
         return self._feedforward
 
+    @property
+    def target_velocity(self) -> tuple[np.ndarray, np.ndarray]:
+        """The primary target's velocity estimated from the targets' spacing, before the
+        feed-forward filter: linear [m/s] (capped at 4x max_speed_mps) and angular [rad/s],
+        both in the primary's workspace frame."""
+        return self._target_v_raw.copy(), self._target_w_raw.copy()
+
     def role(self, robot: str) -> str | None:
         arm = self._arms.get(robot)
         return None if arm is None else arm.role

@@ -272,10 +272,15 @@ class ControlLoop:
             q = quality(map, box.lo_m, box.hi_m, spacing=cfg.quality_spacing_m)
         except MappingError as exc:
             raise AdmissionError(f"map for {robot}: quality check failed: {exc}") from exc
-        if q.min_det <= 0 or getattr(q, "folds", False):
+        if q.min_det <= 0 or q.folds:
+            why = (
+                f"its Jacobian is not finite at {q.non_finite} of {q.n_points} grid points"
+                if q.non_finite
+                else f"min det J = {q.min_det:.3g} <= 0"
+            )
             raise AdmissionError(
-                f"map for {robot}: it folds over the workspace box (min det J = {q.min_det:.3g} "
-                "<= 0); pass force=True to use it anyway"
+                f"map for {robot}: it folds over the workspace box ({why}); "
+                "pass force=True to use it anyway"
             )
         if q.max_gradient > cfg.max_gradient:
             raise AdmissionError(

@@ -79,6 +79,19 @@ class _Latency:
         self.count = 0
         self._pct: dict[str, float | None] = {}
 
+    def record(self, snap: LoopSnapshot) -> None:
+        """Note the tick's target if it is a new one (its commands were sent just before the
+        listeners run)."""
+        if snap.target_seq == self.last_seq or snap.target_seq < 0:
+            return
+        self.last_seq = snap.target_seq
+        self.last_arrival_ms = (time.perf_counter() - snap.target_received_s) * 1e3
+        self.last_age_ms = (time.time() - snap.target_stamp_s) * 1e3
+        self.count += 1
+        self.arrival_ms.append(self.last_arrival_ms)
+        if not math.isnan(self.last_age_ms):
+            self.age_ms.append(self.last_age_ms)
+
     def summary(self, refresh: bool) -> dict[str, Any]:
         """The latest values, and percentiles (recomputed only when `refresh`: they cost
         ~0.1 ms, too much for every tick)."""
@@ -410,16 +423,7 @@ class ControllerNode:
             self._trip(
                 f"no heartbeat for {silent:.3f} s (timeout {self.config.server_timeout_s} s)"
             )
-        lat = self._latency
-        if snap.target_seq != lat.last_seq and snap.target_seq >= 0:
-            # The commands of this tick were sent just before the listeners run.
-            lat.last_seq = snap.target_seq
-            lat.last_arrival_ms = (time.perf_counter() - snap.target_received_s) * 1e3
-            lat.last_age_ms = (time.time() - snap.target_stamp_s) * 1e3
-            lat.count += 1
-            lat.arrival_ms.append(lat.last_arrival_ms)
-            if not math.isnan(lat.last_age_ms):
-                lat.age_ms.append(lat.last_age_ms)
+        self._latency.record(snap)
         taken = self.loop.published_take
         replies = []
         with self._lock:

@@ -254,3 +254,60 @@ async def test_the_admission_boundaries(tmp_path):
         _stored_quality(c, map_id, max_gradient=5.0 + 1e-9)
         r = await c.put(f"{T}/followers/right_arm/map", json={"map_id": map_id})
         assert r.status_code == 409 and "max gradient" in r.json()["error"]["message"]
+
+
+async def _refusal(client, map_id: int, **body) -> tuple[str, str, str]:
+    r = await client.put(f"{T}/followers/right_arm/map", json={"map_id": map_id, **body})
+    assert r.status_code == 409, r.text
+    err = r.json()["error"]
+    return err["message"], err["field"], err["code"]
+
+
+async def test_every_map_refusal_names_the_map_the_field_and_the_rule(cell):
+    """Each of admission's refusals: the message says what is wrong with which map, `field`
+    is map_id, `code` the rule."""
+    await cell.post("/api/v1/workspaces", json=workspace("third", "third_arm", RIGHT))
+    into_third = await rdiff_map(cell, follower="third")
+    assert await _refusal(cell, into_third) == (
+        f"map_id: map {into_third} maps into workspace 'third' of robot 'third_arm', "
+        "not of 'right_arm'",
+        "map_id",
+        "map_wrong_robot",
+    )
+    from_third = await rdiff_map(cell, primary="third")
+    assert await _refusal(cell, from_third) == (
+        f"map_id: map {from_third} starts from workspace 'third' of robot 'third_arm', "
+        "not of the primary 'left_arm'",
+        "map_id",
+        "map_wrong_robot",
+    )
+    map_id = await rdiff_map(cell)
+    _stored_quality(cell, map_id, folds=True)
+    message, field, code = await _refusal(cell, map_id)
+    assert message.startswith(f"map {map_id} folds (min det J = ")
+    assert message.endswith(") and is no diffeomorphism: it can never drive a follower")
+    assert (field, code) == ("map_id", "map_not_admissible")
+    _stored_quality(cell, map_id, folds=False, max_gradient=1e3)
+    message, field, code = await _refusal(cell, map_id)
+    assert message == (
+        f"map {map_id} has max gradient 1e+03 > the limit 50 (control.max_gradient): the "
+        "follower would move too fast; pass force=true to accept it anyway"
+    )
+    assert (field, code) == ("map_id", "map_not_admissible")
+    await cell.put("/api/v1/workspaces/right/keypoints/red", json={"position": [0.51, 0.2, 1.2]})
+    assert await _refusal(cell, map_id) == (
+        f"map {map_id} is stale (keypoints changed since the fit): refit it first",
+        "map_id",
+        "map_stale",
+    )
+    # Its follower workspace deleted under it (a delete racing the assignment: the API's own
+    # delete refuses while maps use a workspace, so the row goes directly).
+    await cell.post("/api/v1/workspaces", json=workspace("right2", "right_arm", RIGHT))
+    gone = await rdiff_map(cell, follower="right2")
+    with cell.app.state.services.store.transaction() as conn:
+        conn.execute("DELETE FROM workspaces WHERE name = 'right2'")
+    assert await _refusal(cell, gone) == (
+        f"map {gone}: its workspaces no longer exist",
+        "map_id",
+        "map_stale",
+    )

@@ -1,4 +1,5 @@
 import sqlite3
+from pathlib import Path
 
 import pytest
 
@@ -74,6 +75,100 @@ def test_closed_store_refuses_work(tmp_path):
     assert not store.ping()
     with pytest.raises(ServerError, match="not open"), store.transaction():
         pass
+
+
+def test_a_new_store_is_closed_until_opened_and_opens_in_new_folders(tmp_path):
+    store = Store(tmp_path / "a" / "b" / "db.sqlite3")
+    assert store.is_open is False and store.ping() is False
+    store.open()
+    try:
+        assert store.is_open is True and store.ping() is True
+    finally:
+        store.close()
+    assert store.is_open is False and store.ping() is False
+
+
+def test_a_closed_store_opens_again_on_fresh_connections(tmp_path):
+    store = Store(tmp_path / "db.sqlite3").open()
+    with store.transaction() as conn:
+        conn.execute("INSERT INTO meta (key, value) VALUES ('k', 'v')")
+    store.close()
+    store.open()
+    try:
+        with store.read() as conn:
+            assert conn.execute("SELECT value FROM meta WHERE key = 'k'").fetchone()[0] == "v"
+    finally:
+        store.close()
+
+
+def test_close_closes_every_threads_connection(tmp_path):
+    import threading
+
+    store = Store(tmp_path / "db.sqlite3").open()
+    held: list[sqlite3.Connection] = []
+
+    def worker() -> None:
+        with store.read() as conn:
+            held.append(conn)
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join(30)
+    store.close()  # from this thread, not the worker's
+    with pytest.raises(sqlite3.ProgrammingError, match="closed database"):
+        held[0].execute("SELECT 1")
+
+
+def test_wal_is_required(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    store = Store(Path(":memory:"))  # an in-memory database cannot journal to a WAL file
+    with pytest.raises(
+        ServerError, match=r"data_dir: cannot enable WAL mode on :memory: \(got memory\)"
+    ):
+        store.open()
+    store.close()
+
+
+def test_nested_transactions_are_refused_in_one_thread(tmp_path):
+    store = Store(tmp_path / "db.sqlite3").open()
+    try:
+        with (
+            store.transaction(),
+            pytest.raises(ServerError, match="store: nested transactions are not supported"),
+            store.read(),
+        ):
+            pass
+    finally:
+        store.close()
+
+
+def test_a_vanished_database_is_an_error_not_a_new_empty_one(tmp_path):
+    """A thread that opens its connection after the file is gone gets an error (and a ping
+    says no), never a fresh database without the data."""
+    import threading
+
+    path = tmp_path / "db.sqlite3"
+    store = Store(path).open()
+    try:
+        for suffix in ("", "-wal", "-shm"):
+            Path(f"{path}{suffix}").unlink(missing_ok=True)
+        seen: list[object] = []
+
+        def worker() -> None:
+            seen.append(store.ping())
+            try:
+                with store.read():
+                    pass
+            except ServerError as exc:
+                seen.append(str(exc))
+
+        t = threading.Thread(target=worker)
+        t.start()
+        t.join(30)
+        assert seen == [False, f"store: database {path} disappeared"]
+        assert not path.exists()
+    finally:
+        store.close()
 
 
 def _pragmas(conn: sqlite3.Connection) -> dict[str, object]:

@@ -166,6 +166,92 @@ def test_missing_joint_state_is_a_backend_fault(core, cell):
     assert out.snapshot.fault_code == "BACKEND" and not out.snapshot.engaged
 
 
+def test_a_missing_joint_state_stops_every_arm_unscaled(core, cell):
+    arms = Arms(cell)
+    run(core, arms, 50, HOME, commands=(Command.ENGAGE,))
+    states = arms.states()
+    del states["right_arm"]
+    out = core.step(StepInputs(target=target(HOME, 60, core.loop_time_s)), states, DT)
+    snap = out.snapshot
+    assert snap.fault == "backend: no joint state" and not snap.engaged
+    assert snap.speed_scale == 1.0 and snap.limited_by is None
+    assert not any(r.limited for r in snap.robots.values())
+    assert all(not np.any(v) for v in out.commands.values())
+
+
+def test_joint_states_the_model_cannot_take_are_a_backend_fault(core, cell):
+    arms = Arms(cell)
+    run(core, arms, 50, HOME, commands=(Command.ENGAGE,))
+    states = arms.states()
+    bad = states["right_arm"]
+    states["right_arm"] = JointState("right_arm", (), bad.positions[:5], np.zeros(5), 0.0, 0)
+    out = core.step(StepInputs(target=target(HOME, 60, core.loop_time_s)), states, DT)
+    snap = out.snapshot
+    assert snap.fault_code == "BACKEND" and not snap.engaged
+    # The model's own words: the 5 positions do not fit its 6 joints.
+    assert snap.fault.startswith("backend: ") and "shape (5,)" in snap.fault, snap.fault
+    assert all(not np.any(v) for v in out.commands.values())
+
+
+def test_the_gripper_command_stays_in_the_snapshot_until_the_next(core, cell):
+    arms = Arms(cell)
+    out = core.step(StepInputs(gripper={"right_arm": 0.7}), arms.states(), DT)
+    assert out.gripper == {"right_arm": 0.7}
+    assert out.snapshot.robots["right_arm"].gripper_command == 0.7
+    later = run(core, arms, 3)[-1]
+    assert later.gripper == {} and later.snapshot.robots["right_arm"].gripper_command == 0.7
+    assert math.isnan(later.snapshot.robots["left_arm"].gripper_command)  # none sent
+
+
+def test_the_target_shows_its_source(core, cell):
+    arms = Arms(cell)
+    tgt = TargetInput(HOME, DOWN, seq=3, received_s=0.0, source="ws", received_wall_s=12.5)
+    snap = core.step(StepInputs(target=tgt), arms.states(), DT).snapshot
+    assert (snap.operator_source, snap.operator_stamp_s, snap.target_seq) == ("ws", 12.5, 3)
+
+
+def _velocity_after(core, arms, targets):
+    """Step once per (position, wxyz, received_s); the core's raw target velocity after."""
+    for i, (p, q, t) in enumerate(targets):
+        tgt = TargetInput(np.asarray(p, float), np.asarray(q, float), seq=i + 1, received_s=t)
+        core.step(StepInputs(target=tgt), arms.states(), DT)
+    return core.target_velocity
+
+
+def test_the_target_velocity_is_measured_over_at_least_half_a_tick(cell, paper_ik_model):
+    """A burst of targets closer than half a tick (after a stall) keeps the old baseline: its
+    timing noise would make huge velocities; half a tick or more is a measurement."""
+    step = np.array([0.001, 0.0, 0.0])
+    for t0 in (0.0, 10.0):
+        core = ControlCore(cell, LoopConfig(), ik_model=paper_ik_model)
+        arms = Arms(cell)
+        v, w = _velocity_after(core, arms, [(HOME, DOWN, t0), (HOME + step, DOWN, t0 + 0.4 * DT)])
+        assert not v.any() and not w.any(), t0  # 0.4 tick after the first: no estimate yet
+    core = ControlCore(cell, LoopConfig(), ik_model=paper_ik_model)
+    v, _ = _velocity_after(core, Arms(cell), [(HOME, DOWN, 0.0), (HOME + step, DOWN, 0.5 * DT)])
+    np.testing.assert_allclose(v, step / (0.5 * DT), rtol=1e-12)
+
+
+def test_the_target_velocity_is_linear_and_angular_and_capped(cell, paper_ik_model):
+    from scipy.spatial.transform import Rotation
+
+    cfg = LoopConfig(max_speed_mps=0.25)
+    core = ControlCore(cell, cfg, ik_model=paper_ik_model)
+    turn = Rotation.from_rotvec([0.0, 0.0, 0.01])  # 0.01 rad about z in one tick
+    down = Rotation.from_quat(DOWN, scalar_first=True)
+    q2 = (turn * down).as_quat(scalar_first=True)
+    dp = np.array([0.0002, -0.0001, 0.0])  # 0.11 m/s: under the cap
+    v, w = _velocity_after(core, Arms(cell), [(HOME, DOWN, 0.0), (HOME + dp, q2, DT)])
+    np.testing.assert_allclose(v, dp / DT, rtol=1e-9)
+    np.testing.assert_allclose(w, [0.0, 0.0, 0.01 / DT], rtol=1e-9, atol=1e-9)
+    # A jump of 5 cm in one tick (25 m/s): the estimate is a hint, capped at 4 x 0.25 m/s.
+    core = ControlCore(cell, cfg, ik_model=paper_ik_model)
+    jump = np.array([0.03, 0.04, 0.0])
+    v, _ = _velocity_after(core, Arms(cell), [(HOME, DOWN, 0.0), (HOME + jump, DOWN, DT)])
+    np.testing.assert_allclose(v, jump / 0.05 * 1.0, rtol=1e-12)
+    assert np.linalg.norm(v) == pytest.approx(4 * 0.25)
+
+
 def test_follower_only_core_maps_the_primary_target(cell, paper_ik_model):
     # A controller of the follower alone: it maps the primary target, drives only its arm.
     core = ControlCore(cell, LoopConfig(), arms=("right_arm",))

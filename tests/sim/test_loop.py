@@ -240,7 +240,9 @@ def test_mapped_target_outside_the_box_is_clamped_visibly(make_loop):
 def test_map_admission(make_loop):
     loop, _ = make_loop(max_gradient=50.0)
     mirror = AffineTestMap(np.diag([1.0, -1.0, 1.0]), np.array([0.0, 0.6, 0.0]))
-    with pytest.raises(AdmissionError, match="folds"):
+    with pytest.raises(
+        AdmissionError, match=r"folds over the workspace box \(min det J = -1 <= 0\)"
+    ):
         loop.set_follower_map("right_arm", mirror)
     with pytest.raises(AdmissionError, match="max gradient"):
         loop.set_follower_map("right_arm", scaled_about(HOME, 60.0))
@@ -250,6 +252,46 @@ def test_map_admission(make_loop):
         loop.set_follower_map("left_arm", shift())
     with pytest.raises(SimError, match="unknown robot"):
         loop.set_follower_map("no_arm", shift())
+
+
+class _NonFiniteBeyond(AffineTestMap):
+    """The identity whose Jacobian is non-finite beyond y = y_max: it does not fold where it
+    is finite (min det J = 1 > 0), so only the `folds` clause of admission sees it."""
+
+    def __init__(self, y_max: float) -> None:
+        super().__init__(np.eye(3), np.zeros(3))
+        self.y_max = y_max
+
+    def _jacobian(self, P: np.ndarray) -> np.ndarray:
+        J = super()._jacobian(P)
+        J[P[:, 1] > self.y_max] = np.nan
+        return J
+
+
+def test_map_admission_refuses_non_finite_jacobians_by_the_folds_clause_alone(make_loop):
+    loop, _ = make_loop()
+    box = loop.core.admission_box
+    m = _NonFiniteBeyond(float(box.lo_m[1] + box.hi_m[1]) / 2)
+    q = mapping.quality(m, box.lo_m, box.hi_m, spacing=loop.config.quality_spacing_m)
+    assert q.folds and q.min_det == 1.0 and q.non_finite > 0
+    with pytest.raises(
+        AdmissionError,
+        match=rf"right_arm: it folds .* \(its Jacobian is not finite at {q.non_finite} of "
+        rf"{q.n_points} grid points\)",
+    ):
+        loop.set_follower_map("right_arm", m)
+    loop.set_follower_map("right_arm", m, map_id="forced", force=True)
+    assert loop.run_ticks(1).robots["right_arm"].map_id == "forced"
+
+
+def test_map_admission_uses_the_configured_grid_and_names_a_failed_check(make_loop):
+    """A spacing too fine for the box is the quality check's error, named as the map's."""
+    loop, _ = make_loop(quality_spacing_m=1e-4)
+    with pytest.raises(
+        AdmissionError, match=r"map for right_arm: quality check failed: spacing: .* exceed"
+    ):
+        loop.set_follower_map("right_arm", shift())
+    assert loop.run_ticks(1).robots["right_arm"].map_id is None
 
 
 def test_feedforward_removes_the_lag(make_loop):
