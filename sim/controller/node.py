@@ -231,6 +231,7 @@ class ControllerNode:
         self._servers: set[str] = set()
         self._silent_tripped = False
         self._slow_period = 1.0 / self.config.state_rate_hz
+        self.states_sent = 0  # loop-rate states put (none while nobody subscribes)
         self._next_slow = 0.0
         self._state_pub: Any = None
         self._slow_pub: Any = None
@@ -328,7 +329,7 @@ class ControllerNode:
     def _on_server_alive(self, sample: Any) -> None:
         import zenoh
 
-        server = str(sample.key_expr).rsplit("/", 1)[-1]
+        server = str(sample.key_expr)  # each server's token key is its own
         if sample.kind == zenoh.SampleKind.DELETE:
             self._servers.discard(server)
             if not self._servers and self._server_seen:
@@ -453,6 +454,7 @@ class ControllerNode:
         with contextlib.suppress(Exception):
             if job.full:
                 self._state_pub.put(payload)
+                self.states_sent += 1
             if job.slow:
                 self._slow_pub.put(payload)
 
@@ -472,6 +474,7 @@ class ControllerNode:
             "latency": lat,
             "targets_rejected": self.targets_rejected,
             "states_dropped": self._outbox.dropped,
+            "states_sent": self.states_sent,
             "estop_sent_s": None if math.isnan(self.estop_sent_s) else self.estop_sent_s,
             "sched_fifo": self.loop.sched_fifo,
             "priority_raised": self.loop.priority_raised,

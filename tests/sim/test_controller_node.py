@@ -387,3 +387,173 @@ def test_a_late_decimated_state_does_not_undo_a_reset(node_and_client):
     assert len(seen) > 20 and not any(seen)
     # The client still takes the controller's own states after it.
     assert client.states()[node.id]["seq"] > stale["seq"]
+
+
+def _wait_for(predicate, timeout_s=10.0):
+    deadline = time.monotonic() + timeout_s
+    while not predicate() and time.monotonic() < deadline:
+        time.sleep(0.005)
+    return predicate()
+
+
+def test_every_command_reaches_the_loop_over_the_link(node_and_client, cell):
+    """map (its id, force, and None to clear it; a robot of another controller is not this
+    one's to refuse), gripper, feedforward; an unknown op is refused by name."""
+    import mapping
+    from sim.controller.client import ControllerError
+    from sim.errors import AdmissionError
+
+    node, client = node_and_client
+    src, dst = cell.primary.keypoint_array(), cell.followers[0].keypoint_array()
+    fitted = mapping.fit("rdiff", src, dst)
+    snap = client.set_follower_map("right_arm", fitted, map_id=7)
+    assert snap.robots["right_arm"].map_id == 7
+    np.testing.assert_allclose(
+        node.loop.core.map_of("right_arm").position(src), fitted.position(src), atol=1e-12
+    )
+    home = np.array(HOME_TCP_M)
+    steep = mapping.fit("rdiff", src, home + 60.0 * (dst - home))
+    with pytest.raises(AdmissionError, match="max gradient"):
+        client.set_follower_map("right_arm", steep, map_id=8)
+    assert (
+        client.set_follower_map("right_arm", steep, map_id=8, force=True).robots["right_arm"].map_id
+        == 8
+    )
+    client.command("map", robot="ghost_arm", map=None, map_id=9)  # not this controller's arm
+    snap = client.set_follower_map("right_arm", None)
+    assert snap.robots["right_arm"].map_id is None and node.loop.core.map_of("right_arm") is None
+    client.set_gripper("right_arm", 0.4)
+    assert _wait_for(lambda: node.loop.snapshot().robots["right_arm"].gripper_command == 0.4)
+    assert client.set_feedforward(False).feedforward is False
+    assert client.set_feedforward(True).feedforward is True
+    with pytest.raises(ControllerError, match="command: unknown op 'dance'"):
+        client.command("dance")
+
+
+def test_commands_count_as_the_servers_heartbeat_and_reset_rearms_the_trip(
+    cell, paper_model, paper_ik_model
+):
+    """A server that sends no heartbeats but commands every 0.3 s is alive (timeout 1 s);
+    once it falls silent the arms stop (SERVER_SILENT); after reset and engage, a second
+    silence trips again."""
+    import json as json_
+
+    from sim.controller.keys import Keys, encode_target
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    backend = MujocoBackend(cell, paper_model)
+    loop = ControlLoop(cell, backend, LoopConfig(watchdog_timeout_s=30.0), ik_model=paper_ik_model)
+    node = ControllerNode(
+        loop, NodeConfig(zenoh=ZenohConfig(mode="router", listen=(ep,)), server_timeout_s=1.0)
+    )
+    node.start()
+    raw = open_session(ZenohConfig(mode="client", connect=(ep,)))
+    keys = Keys("paper")
+
+    def command(op):
+        replies = list(raw.get(keys.command("c0"), payload=json_.dumps({"op": op}), timeout=5.0))
+        assert replies and replies[0].ok is not None, op
+        return orjson.loads(replies[0].ok.payload.to_bytes())
+
+    try:
+        raw.put(
+            keys.target, encode_target(1, time.time(), np.array(HOME_TCP_M), np.array(DOWN_WXYZ))
+        )
+        raw.put(keys.heartbeat, b"")  # the server is seen: from here on its silence counts
+        for cycle in range(2):
+            assert command("engage")["engaged"] is True
+            for _ in range(6):  # 1.8 s of commands only
+                time.sleep(0.3)
+                state = command("state")
+                assert state["engaged"] is True and state["fault"] is None, (cycle, state)
+            t0 = time.monotonic()
+            assert _wait_for(lambda: loop.snapshot().fault_code == "SERVER_SILENT"), cycle
+            assert time.monotonic() - t0 < 3.0 and not loop.snapshot().engaged
+            # The detail gives the silence: just past the 1 s timeout (the last command).
+            detail = loop.snapshot().fault
+            silent_s = float(detail.split("no heartbeat for ")[1].split(" s ")[0])
+            assert 1.0 < silent_s < 2.5 and detail.endswith("(timeout 1.0 s)"), detail
+            assert command("reset")["fault"] is None
+    finally:
+        raw.close()
+        node.stop()
+        backend.close()
+
+
+def test_the_arms_stop_when_the_last_server_leaves(cell, paper_model, paper_ik_model):
+    """Liveliness: with two servers, one leaving changes nothing; the last one leaving stops
+    the arms at once (SERVER_SILENT, long before the heartbeat timeout)."""
+    import json as json_
+
+    from sim.controller.keys import Keys, encode_target
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    backend = MujocoBackend(cell, paper_model)
+    loop = ControlLoop(cell, backend, LoopConfig(watchdog_timeout_s=30.0), ik_model=paper_ik_model)
+    node = ControllerNode(
+        loop, NodeConfig(zenoh=ZenohConfig(mode="router", listen=(ep,)), server_timeout_s=30.0)
+    )
+    node.start()
+    raw = open_session(ZenohConfig(mode="client", connect=(ep,)))
+    keys = Keys("paper")
+    try:
+        tokens = [raw.liveliness().declare_token(keys.alive_server(n)) for n in ("a", "b")]
+        assert _wait_for(lambda: len(node._servers) == 2), node._servers
+        raw.put(
+            keys.target, encode_target(1, time.time(), np.array(HOME_TCP_M), np.array(DOWN_WXYZ))
+        )
+        replies = list(
+            raw.get(keys.command("c0"), payload=json_.dumps({"op": "engage"}), timeout=5.0)
+        )
+        assert orjson.loads(replies[0].ok.payload.to_bytes())["engaged"] is True
+        tokens[0].undeclare()
+        assert _wait_for(lambda: len(node._servers) == 1)
+        time.sleep(0.3)
+        assert loop.snapshot().engaged and loop.snapshot().fault is None, loop.snapshot().fault
+        t0 = time.monotonic()
+        tokens[1].undeclare()
+        assert _wait_for(lambda: loop.snapshot().fault_code == "SERVER_SILENT", 5.0)
+        assert time.monotonic() - t0 < 2.0 and not loop.snapshot().engaged
+        assert loop.snapshot().fault == "server silent: the server left (liveliness)"
+    finally:
+        raw.close()
+        node.stop()
+        backend.close()
+
+
+def test_the_state_keys_go_out_as_asked_and_the_percentiles_refresh(node_and_client):
+    """The every-tick key is put only while someone subscribes (states_sent stays still
+    otherwise); the decimated key goes out at state_rate_hz (50 Hz), each with fresh
+    latency percentiles."""
+    from sim.controller.keys import Keys
+
+    node, client = node_and_client
+    client.set_primary_target(np.array(HOME_TCP_M), np.array(DOWN_WXYZ))
+    client.engage()
+    time.sleep(1.0)
+    assert node.state()["states_sent"] == 0  # nobody listens to the every-tick key
+    got = []
+    client.add_listener(got.append)
+    assert _wait_for(lambda: len(got) >= 100)
+    assert node.state()["states_sent"] >= 100
+    client.remove_listener(got.append)
+    time.sleep(0.5)
+    still = node.state()["states_sent"]
+    time.sleep(0.5)
+    assert node.state()["states_sent"] == still
+    slow = []
+    sub = client._session.declare_subscriber(
+        Keys("paper").state_slow(),
+        lambda s: slow.append((time.monotonic(), orjson.loads(s.payload.to_bytes()))),
+    )
+    try:
+        for _ in range(118):  # targets at ~100 Hz for ~1.2 s: latencies to summarise
+            client.set_primary_target(np.array(HOME_TCP_M), np.array(DOWN_WXYZ))
+            time.sleep(0.01)
+    finally:
+        sub.undeclare()
+    span = slow[-1][0] - slow[0][0]
+    rate = (len(slow) - 1) / span
+    assert 30.0 < rate < 70.0, (rate, len(slow))
+    p99 = [m["latency"]["arrival_to_command_ms_p99"] for _, m in slow]
+    assert p99[-1] is not None and len(set(p99[-20:])) > 1, p99[-20:]
