@@ -39,9 +39,10 @@ mkdir -p .mutants
 # runtime does not survive a fork: a parent that ran the stats' Zenoh tests hangs every mutant
 # it forks (each then "times out", counted as killed). So the stats (all of them, or the
 # tests changed since) are collected here, in a process of their own, which then runs one
-# mutant of a pure function; the runs below load them.
+# mutant whose tests use no Zenoh (fault_now: test_core and a failing MuJoCo backend); the
+# runs below load them.
 echo "== stats"
-.venv/bin/mutmut run "sim.safety.x_smoothstep__mutmut_1" > .mutants/log-stats.txt 2>&1 || {
+.venv/bin/mutmut run "sim.core.xǁControlCoreǁfault_now__mutmut_1" > .mutants/log-stats.txt 2>&1 || {
   echo "mutation.sh: collecting the stats failed (see .mutants/log-stats.txt)" >&2; exit 2; }
 for m in "${order[@]}"; do
   echo "== $m (cap ${cap} s)"

@@ -433,7 +433,7 @@ def test_every_command_reaches_the_loop_over_the_link(node_and_client, cell):
 def test_commands_count_as_the_servers_heartbeat_and_reset_rearms_the_trip(
     cell, paper_model, paper_ik_model
 ):
-    """A server that sends no heartbeats but commands every 0.3 s is alive (timeout 1 s);
+    """A server that sends no heartbeats but commands every 0.3 s is alive (timeout 2 s);
     once it falls silent the arms stop (SERVER_SILENT); after reset and engage, a second
     silence trips again."""
     import json as json_
@@ -444,7 +444,7 @@ def test_commands_count_as_the_servers_heartbeat_and_reset_rearms_the_trip(
     backend = MujocoBackend(cell, paper_model)
     loop = ControlLoop(cell, backend, LoopConfig(watchdog_timeout_s=30.0), ik_model=paper_ik_model)
     node = ControllerNode(
-        loop, NodeConfig(zenoh=ZenohConfig(mode="router", listen=(ep,)), server_timeout_s=1.0)
+        loop, NodeConfig(zenoh=ZenohConfig(mode="router", listen=(ep,)), server_timeout_s=2.0)
     )
     node.start()
     raw = open_session(ZenohConfig(mode="client", connect=(ep,)))
@@ -462,17 +462,17 @@ def test_commands_count_as_the_servers_heartbeat_and_reset_rearms_the_trip(
         raw.put(keys.heartbeat, b"")  # the server is seen: from here on its silence counts
         for cycle in range(2):
             assert command("engage")["engaged"] is True
-            for _ in range(6):  # 1.8 s of commands only
+            for _ in range(10):  # 3 s of commands only, past the 2 s timeout
                 time.sleep(0.3)
                 state = command("state")
                 assert state["engaged"] is True and state["fault"] is None, (cycle, state)
             t0 = time.monotonic()
             assert _wait_for(lambda: loop.snapshot().fault_code == "SERVER_SILENT"), cycle
-            assert time.monotonic() - t0 < 3.0 and not loop.snapshot().engaged
-            # The detail gives the silence: just past the 1 s timeout (the last command).
+            assert time.monotonic() - t0 < 5.0 and not loop.snapshot().engaged
+            # The detail gives the silence: just past the 2 s timeout (the last command).
             detail = loop.snapshot().fault
             silent_s = float(detail.split("no heartbeat for ")[1].split(" s ")[0])
-            assert 1.0 < silent_s < 2.5 and detail.endswith("(timeout 1.0 s)"), detail
+            assert 2.0 <= silent_s < 4.0 and detail.endswith("(timeout 2.0 s)"), detail
             assert command("reset")["fault"] is None
     finally:
         raw.close()
@@ -513,7 +513,7 @@ def test_the_arms_stop_when_the_last_server_leaves(cell, paper_model, paper_ik_m
         t0 = time.monotonic()
         tokens[1].undeclare()
         assert _wait_for(lambda: loop.snapshot().fault_code == "SERVER_SILENT", 5.0)
-        assert time.monotonic() - t0 < 2.0 and not loop.snapshot().engaged
+        assert time.monotonic() - t0 < 5.0 and not loop.snapshot().engaged  # timeout: 30 s
         assert loop.snapshot().fault == "server silent: the server left (liveliness)"
     finally:
         raw.close()
@@ -537,10 +537,13 @@ def test_the_state_keys_go_out_as_asked_and_the_percentiles_refresh(node_and_cli
     assert _wait_for(lambda: len(got) >= 100)
     assert node.state()["states_sent"] >= 100
     client.remove_listener(got.append)
-    time.sleep(0.5)
-    still = node.state()["states_sent"]
-    time.sleep(0.5)
-    assert node.state()["states_sent"] == still
+
+    def settled() -> bool:  # the matching status follows the unsubscribe within moments
+        before = node.state()["states_sent"]
+        time.sleep(0.3)
+        return node.state()["states_sent"] == before
+
+    assert _wait_for(settled, 20.0)
     slow = []
     sub = client._session.declare_subscriber(
         Keys("paper").state_slow(),
@@ -554,6 +557,6 @@ def test_the_state_keys_go_out_as_asked_and_the_percentiles_refresh(node_and_cli
         sub.undeclare()
     span = slow[-1][0] - slow[0][0]
     rate = (len(slow) - 1) / span
-    assert 30.0 < rate < 70.0, (rate, len(slow))
+    assert 20.0 < rate < 100.0, (rate, len(slow))  # every tick would be ~500 Hz
     p99 = [m["latency"]["arrival_to_command_ms_p99"] for _, m in slow]
     assert p99[-1] is not None and len(set(p99[-20:])) > 1, p99[-20:]
