@@ -310,6 +310,12 @@ class ControlCore:
         both in the primary's workspace frame."""
         return self._target_v_raw.copy(), self._target_w_raw.copy()
 
+    @property
+    def feedforward_velocity(self) -> tuple[np.ndarray, np.ndarray]:
+        """The filtered feed-forward of the primary target (what the IK is given before the
+        maps): linear [m/s] and angular [rad/s]; zero input once the target is stale."""
+        return self._v_ff.copy(), self._w_ff.copy()
+
     def role(self, robot: str) -> str | None:
         arm = self._arms.get(robot)
         return None if arm is None else arm.role
@@ -394,8 +400,9 @@ class ControlCore:
         finally:
             self._parts["ik_fk"] = time.perf_counter() - t0
         if self._fault is not None and self._fault[0] is Fault.BACKEND and not self._fault_kept:
-            # The arms answer again: say so, but stay disengaged until engage().
-            self._fault = (Fault.ESTOP, "") if self._estop else None
+            # The arms answer again: say so, but stay disengaged until engage(). (A latched
+            # e-stop is never here: _on_fault leaves it the headline.)
+            self._fault = None
         actual: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         for robot, arm in self._arms.items():
             p_w, q_w = self._ik.tcp_pose(robot)
@@ -415,7 +422,7 @@ class ControlCore:
         self._w_ff = self._w_ff + alpha * (w_in - self._w_ff)
 
         targets: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        commands: dict[str, np.ndarray] = {}
+        commands: dict[str, np.ndarray]  # every branch below sets it
         scale, limited_by = 1.0, None
         engaged, estop = self._engaged, self._estop
         tracking = engaged and not estop and target_p is not None
@@ -456,7 +463,6 @@ class ControlCore:
                         start_p=actual[robot][0].copy(),
                         start_q=actual[robot][1].copy(),
                     )
-                    arm.last_cmd = np.zeros(6)
                 self._limiter.reset()
             try:
                 targets, ff = self._targets(target_p, target_q, self._feedforward)
@@ -471,7 +477,7 @@ class ControlCore:
                         R = arm.T_world_ws[:3, :3]
                         world_ff[robot] = (R @ ff[robot][0], R @ ff[robot][1])
                 t0 = time.perf_counter()
-                result = self._ik.solve(world_t, world_ff if world_ff else None)
+                result = self._ik.solve(world_t, world_ff)  # {}: no feed-forward
                 self._parts["ik_solve"] = time.perf_counter() - t0
             except Exception as exc:
                 self._on_fault(Fault.CONTROL, f"{type(exc).__name__}: {exc}")
@@ -488,7 +494,7 @@ class ControlCore:
                 self._stopping_t0 = self._t
                 self._stop_cmd = {r: a.last_cmd.copy() for r, a in self._arms.items()}
             k = max(0.0, 1.0 - (self._t - self._stopping_t0) / cfg.stop_decel_s)
-            commands = {r: self._stop_cmd.get(r, np.zeros(6)) * k for r in self._arms}
+            commands = {r: self._stop_cmd[r] * k for r in self._arms}
             self._limiter.reset()
             for arm in self._arms.values():
                 arm.engage_blend = None

@@ -560,3 +560,50 @@ def test_the_state_keys_go_out_as_asked_and_the_percentiles_refresh(node_and_cli
     assert 20.0 < rate < 100.0, (rate, len(slow))  # every tick would be ~500 Hz
     p99 = [m["latency"]["arrival_to_command_ms_p99"] for _, m in slow]
     assert p99[-1] is not None and len(set(p99[-20:])) > 1, p99[-20:]
+
+
+def test_a_server_that_appears_counts_as_alive_until_it_falls_silent(
+    cell, paper_model, paper_ik_model
+):
+    """A server's liveliness token arriving is a sign of life like a heartbeat: engaged by a
+    command at t = 0, a token at t = 1 s keeps the arms going past the 2 s timeout of that
+    command; the silence after the token then stops them."""
+    import json as json_
+
+    from sim.controller.keys import Keys, encode_target
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    backend = MujocoBackend(cell, paper_model)
+    loop = ControlLoop(cell, backend, LoopConfig(watchdog_timeout_s=30.0), ik_model=paper_ik_model)
+    node = ControllerNode(
+        loop, NodeConfig(zenoh=ZenohConfig(mode="router", listen=(ep,)), server_timeout_s=2.0)
+    )
+    node.start()
+    raw = open_session(ZenohConfig(mode="client", connect=(ep,)))
+    keys = Keys("paper")
+    token = None
+    try:
+        raw.put(
+            keys.target, encode_target(1, time.time(), np.array(HOME_TCP_M), np.array(DOWN_WXYZ))
+        )
+        raw.put(keys.heartbeat, b"")
+        replies = list(
+            raw.get(keys.command("c0"), payload=json_.dumps({"op": "engage"}), timeout=5.0)
+        )
+        assert orjson.loads(replies[0].ok.payload.to_bytes())["engaged"] is True
+        t_engaged = time.monotonic()
+        time.sleep(1.0)
+        token = raw.liveliness().declare_token(keys.alive_server("late"))
+        assert _wait_for(lambda: len(node._servers) == 1)
+        t_token = time.monotonic()
+        time.sleep(max(0.0, t_engaged + 2.5 - time.monotonic()))
+        snap = loop.snapshot()
+        assert snap.engaged and snap.fault is None, snap.fault  # past the command's 2 s
+        assert _wait_for(lambda: loop.snapshot().fault_code == "SERVER_SILENT", 10.0)
+        assert time.monotonic() - t_token >= 2.0 - 0.05
+    finally:
+        if token is not None:
+            token.undeclare()
+        raw.close()
+        node.stop()
+        backend.close()

@@ -101,7 +101,8 @@ def test_estop_zeroes_in_the_same_step_and_latches(core, cell):
     out = core.step(inputs, arms.states(), DT)
     assert all(not np.any(v) for v in out.commands.values())
     s = out.snapshot
-    assert s.estop and not s.engaged and s.fault == "e-stop" and s.fault_code == "ESTOP"
+    assert s.estop and s.engaged is False and s.fault == "e-stop" and s.fault_code == "ESTOP"
+    assert s.speed_scale == 1.0 and s.limited_by is None  # stopped, not slowed
     # engage is ignored while latched (the runner refuses it before it gets here)
     out = run(core, arms, 10, goal, 600, commands=(Command.ENGAGE,))[-1]
     assert out.snapshot.estop and not out.snapshot.engaged
@@ -124,6 +125,22 @@ def test_watchdog_ramps_down_and_resumes(core, cell):
     assert speeds[int(0.25 / DT) + 1] == 0.0  # stop_decel_s
     back = run(core, arms, 5, goal, 10_000)
     assert back[-1].snapshot.fault is None and back[-1].snapshot.engaged
+    # It resumes from where the arms stopped, blending in (no jump), and gets there.
+    first = max(np.abs(v).max() for v in back[0].commands.values())
+    assert first < 0.1 * max(np.abs(v).max() for v in back[-1].commands.values()), first
+    done = run(core, arms, 1500, goal, 20_000)[-1].snapshot
+    assert np.linalg.norm(done.robots["left_arm"].actual_position - goal) < 2e-3
+
+
+def test_targets_back_with_an_engage_resume_from_a_watchdog_trip(core, cell):
+    """Engage and a fresh target in the same step after a trip: engage cleared the fault, so
+    the resume finds none to clear, and tracking resumes."""
+    arms = Arms(cell)
+    run(core, arms, 50, HOME, commands=(Command.ENGAGE,))
+    assert run(core, arms, 150)[-1].snapshot.fault_code == "WATCHDOG"
+    out = run(core, arms, 3, HOME, 1000, commands=(Command.ENGAGE,))[-1]
+    assert out.snapshot.engaged and out.snapshot.fault is None
+    assert out.snapshot.robots["left_arm"].tracking
 
 
 @pytest.mark.parametrize("code", [Fault.BACKEND, Fault.SERVER_SILENT])
@@ -166,15 +183,56 @@ def test_missing_joint_state_is_a_backend_fault(core, cell):
     assert out.snapshot.fault_code == "BACKEND" and not out.snapshot.engaged
 
 
+def test_a_map_that_fails_mid_run_is_a_control_fault_that_stops_every_arm(core, cell):
+    from sim.core import MapInput
+
+    from .maps import AffineTestMap
+
+    class Failing(AffineTestMap):
+        def _position(self, P):
+            raise ValueError("the map's parameters went bad")
+
+    arms = Arms(cell)
+    run(core, arms, 100, HOME + np.array([0.05, 0.0, 0.0]), commands=(Command.ENGAGE,))
+    bad = MapInput("right_arm", Failing(np.eye(3), np.zeros(3)), "bad")
+    out = core.step(StepInputs(maps=(bad,), target=target(HOME, 500, 1.0)), arms.states(), DT)
+    snap = out.snapshot
+    assert snap.fault_code == "CONTROL" and not snap.engaged
+    assert "the map's parameters went bad" in snap.fault
+    assert snap.speed_scale == 1.0 and snap.limited_by is None
+    assert all(not np.any(v) for v in out.commands.values())
+
+
+def test_targets_show_while_the_arms_are_not_driven(core, cell):
+    """Disengaged (before engaging, and after a disengage): each arm's target is still shown,
+    mapped, so the operator can place the target first; nothing moves."""
+    from sim.core import MapInput
+
+    arms = Arms(cell)
+    goal = HOME + np.array([0.02, 0.0, 0.0])
+    core.step(StepInputs(maps=(MapInput("right_arm", shift(0.01), 7),)), arms.states(), DT)
+    for commands in ((), (Command.ENGAGE,)):
+        run(core, arms, 100, goal, commands=commands)
+        out = run(core, arms, 3, goal, 500, commands=(Command.DISENGAGE,))[-1]
+        snap = out.snapshot
+        assert not snap.engaged and not snap.robots["left_arm"].tracking
+        np.testing.assert_allclose(snap.robots["left_arm"].target_position, goal, atol=1e-12)
+        np.testing.assert_allclose(
+            snap.robots["right_arm"].target_position, goal + np.array([0.01, 0, 0]), atol=1e-12
+        )
+
+
 def test_a_missing_joint_state_stops_every_arm_unscaled(core, cell):
     arms = Arms(cell)
     run(core, arms, 50, HOME, commands=(Command.ENGAGE,))
     states = arms.states()
     del states["right_arm"]
-    out = core.step(StepInputs(target=target(HOME, 60, core.loop_time_s)), states, DT)
+    inputs = StepInputs(target=target(HOME, 60, core.loop_time_s), gripper={"right_arm": 0.3})
+    out = core.step(inputs, states, DT)
     snap = out.snapshot
     assert snap.fault == "backend: no joint state" and not snap.engaged
     assert snap.speed_scale == 1.0 and snap.limited_by is None
+    assert out.gripper == {"right_arm": 0.3}  # a gripper command still goes out
     assert not any(r.limited for r in snap.robots.values())
     assert all(not np.any(v) for v in out.commands.values())
 
@@ -185,12 +243,115 @@ def test_joint_states_the_model_cannot_take_are_a_backend_fault(core, cell):
     states = arms.states()
     bad = states["right_arm"]
     states["right_arm"] = JointState("right_arm", (), bad.positions[:5], np.zeros(5), 0.0, 0)
-    out = core.step(StepInputs(target=target(HOME, 60, core.loop_time_s)), states, DT)
+    inputs = StepInputs(target=target(HOME, 60, core.loop_time_s), gripper={"right_arm": 0.3})
+    out = core.step(inputs, states, DT)
     snap = out.snapshot
     assert snap.fault_code == "BACKEND" and not snap.engaged
+    assert snap.speed_scale == 1.0 and snap.limited_by is None
+    assert out.gripper == {"right_arm": 0.3}
     # The model's own words: the 5 positions do not fit its 6 joints.
     assert snap.fault.startswith("backend: ") and "shape (5,)" in snap.fault, snap.fault
     assert all(not np.any(v) for v in out.commands.values())
+
+
+def test_a_latched_estop_stays_the_headline_when_the_arms_answer_again(core, cell):
+    arms = Arms(cell)
+    run(core, arms, 10, HOME, commands=(Command.ENGAGE,))
+    core.step(StepInputs(commands=(Command.ESTOP,)), arms.states(), DT)
+    states = arms.states()
+    del states["right_arm"]
+    assert core.step(StepInputs(), states, DT).snapshot.fault_code == "ESTOP"  # the e-stop stays
+    core.fault_now(Fault.BACKEND, "send failed")  # not shown over the latched e-stop either
+    snap = run(core, arms, 3)[-1].snapshot
+    assert snap.estop and snap.fault == "e-stop" and snap.fault_code == "ESTOP"
+
+
+def test_a_stale_target_stops_feeding_its_velocity_forward(cell, paper_ik_model):
+    """Targets moving at 5 cm/s, then none (the last one stands, the watchdog far off): once
+    the target is stale its velocity no longer feeds forward, and the arm settles on it."""
+    core = ControlCore(cell, LoopConfig(watchdog_timeout_s=5.0), ik_model=paper_ik_model)
+    arms = Arms(cell)
+    run(core, arms, 50, HOME, commands=(Command.ENGAGE,))
+    v = np.array([0.05, 0.0, 0.0])
+    for i in range(500):
+        p = HOME + v * (i * DT)
+        tgt = target(p, 100 + i, core.loop_time_s)
+        arms.apply(core.step(StepInputs(target=tgt), arms.states(), DT).commands)
+    np.testing.assert_allclose(core.target_velocity[0], v, rtol=1e-6)
+    snap = run(core, arms, 500)[-1].snapshot  # 1 s without targets
+    assert snap.engaged and snap.fault is None
+    assert np.linalg.norm(snap.robots["left_arm"].actual_position - p) < 5e-4
+
+
+def _turned(angle_rad: float) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    turn = Rotation.from_rotvec([0.0, 0.0, angle_rad])
+    return (turn * Rotation.from_quat(DOWN, scalar_first=True)).as_quat(scalar_first=True)
+
+
+@pytest.mark.parametrize("filter_s", [0.0, 0.001, 0.02])
+def test_the_feed_forward_is_the_target_velocity_filtered_then_zero_once_stale(
+    cell, paper_ik_model, filter_s
+):
+    """First order: each step moves the feed-forward alpha = min(1, dt / filter_s) of the way
+    to the target's velocity (alpha 1 without a filter); a target older than 3 intervals (at
+    least 50 ms) feeds nothing forward, linear or angular."""
+    core = ControlCore(cell, LoopConfig(feedforward_filter_s=filter_s), ik_model=paper_ik_model)
+    arms = Arms(cell)
+    v, w = np.array([0.05, 0.0, 0.0]), 0.5  # m/s, rad/s about z
+    alpha = 1.0 if filter_s == 0 else min(1.0, DT / filter_s)
+    want_v, want_w = np.zeros(3), np.zeros(3)
+    for i in range(5):
+        tgt = TargetInput(HOME + v * i * DT, _turned(w * i * DT), seq=i + 1, received_s=i * DT)
+        core.step(StepInputs(target=tgt), arms.states(), DT)
+        if i > 0:  # the first target has no velocity yet
+            want_v = want_v + alpha * (v - want_v)
+            want_w = want_w + alpha * (np.array([0.0, 0.0, w]) - want_w)
+        got_v, got_w = core.feedforward_velocity
+        np.testing.assert_allclose(got_v, want_v, rtol=1e-9, atol=1e-12, err_msg=str(i))
+        np.testing.assert_allclose(got_w, want_w, rtol=1e-6, atol=1e-9, err_msg=str(i))
+    # No more targets: fresh for 3 intervals (here the 50 ms floor), then stale.
+    for _ in range(round(0.05 / DT) - 4):
+        core.step(StepInputs(), arms.states(), DT)
+    assert np.linalg.norm(core.feedforward_velocity[0]) > 0.9 * np.linalg.norm(want_v)
+    for _ in range(round(0.3 / DT)):  # then only the filter's decay (0.9^150 with 20 ms)
+        core.step(StepInputs(), arms.states(), DT)
+    v_ff, w_ff = core.feedforward_velocity
+    assert np.linalg.norm(v_ff) < 1e-3 * np.linalg.norm(v) and np.linalg.norm(w_ff) < 1e-3 * w
+
+
+def test_a_slow_stream_goes_stale_after_three_of_its_intervals(cell, paper_ik_model):
+    """Targets every 24 ms (12 steps): stale after 3 x 24 = 72 ms without one, not at 60 ms."""
+    core = ControlCore(cell, LoopConfig(feedforward_filter_s=0.0), ik_model=paper_ik_model)
+    arms = Arms(cell)
+    v = np.array([0.0, 0.02, 0.0])
+    for i in range(4):
+        tgt = TargetInput(HOME + v * i * 0.024, DOWN, seq=i + 1, received_s=i * 0.024)
+        core.step(StepInputs(target=tgt), arms.states(), DT)
+        for _ in range(11):
+            core.step(StepInputs(), arms.states(), DT)
+    # The last target is 11 steps (22 ms) old; at 60 ms it still feeds forward, at 80 ms not.
+    for _ in range(19):
+        core.step(StepInputs(), arms.states(), DT)
+    np.testing.assert_allclose(core.feedforward_velocity[0], v, rtol=1e-9)
+    for _ in range(10):
+        core.step(StepInputs(), arms.states(), DT)
+    assert not core.feedforward_velocity[0].any()
+
+
+def test_engaged_before_any_target_the_primary_holds_where_it_is(core, cell):
+    arms = Arms(cell)
+    outs = run(core, arms, 50, commands=(Command.ENGAGE,))  # no target, 0.1 s: watchdog 0.2 s
+    snap = outs[-1].snapshot
+    assert snap.engaged and snap.fault is None
+    left = snap.robots["left_arm"]
+    assert left.tracking and snap.robots["right_arm"].tracking  # driven, holding still
+    first = outs[0].snapshot  # from the engaging step on, not only once a target came
+    assert first.engaged and first.fault is None and first.robots["left_arm"].tracking
+    np.testing.assert_allclose(snap.operator_position, left.actual_position, atol=1e-9)
+    np.testing.assert_allclose(left.target_position, left.actual_position, atol=1e-6)
+    assert max(np.abs(v).max() for v in outs[-1].commands.values()) < 1e-6
 
 
 def test_the_gripper_command_stays_in_the_snapshot_until_the_next(core, cell):
@@ -289,8 +450,9 @@ def test_each_step_times_its_own_parts(core, cell):
     assert tuple(idle.parts_s) == STEP_PARTS
     assert idle.parts_s["ik_solve"] == 0.0 and idle.parts_s["maps"] == 0.0
     assert idle.parts_s["ik_fk"] > 0 and idle.parts_s["output"] > 0
+    assert all(0 <= v < 1.0 for v in idle.parts_s.values()), idle.parts_s  # durations [s]
     core.step(StepInputs(maps=(MapInput("right_arm", shift(0.01), 7),)), arms.states(), DT)
     out = run(core, arms, 3, HOME, commands=(Command.ENGAGE,))[-1]
-    assert all(out.parts_s[k] > 0 for k in STEP_PARTS), out.parts_s
+    assert all(0 < out.parts_s[k] < 1.0 for k in STEP_PARTS), out.parts_s
     stopped = core.step(StepInputs(commands=(Command.ESTOP,)), arms.states(), DT)
     assert stopped.parts_s["ik_solve"] == 0.0 and stopped.parts_s["ik_fk"] > 0

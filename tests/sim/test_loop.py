@@ -248,6 +248,9 @@ def test_map_admission(make_loop):
         loop.set_follower_map("right_arm", scaled_about(HOME, 60.0))
     loop.set_follower_map("right_arm", scaled_about(HOME, 60.0), map_id="forced", force=True)
     assert loop.run_ticks(1).robots["right_arm"].map_id == "forced"
+    # The limit is a bound: a gradient of exactly 50 (50 I: its norm is 50.0 in floats) is in.
+    loop.set_follower_map("right_arm", scaled_about(HOME, 50.0), map_id="at_limit")
+    assert loop.run_ticks(1).robots["right_arm"].map_id == "at_limit"
     with pytest.raises(SimError, match="primary"):
         loop.set_follower_map("left_arm", shift())
     with pytest.raises(SimError, match="unknown robot"):
