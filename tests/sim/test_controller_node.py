@@ -430,95 +430,56 @@ def test_every_command_reaches_the_loop_over_the_link(node_and_client, cell):
         client.command("dance")
 
 
-def test_commands_count_as_the_servers_heartbeat_and_reset_rearms_the_trip(
-    cell, paper_model, paper_ik_model
-):
-    """A server that sends no heartbeats but commands every 0.3 s is alive (timeout 2 s);
-    once it falls silent the arms stop (SERVER_SILENT); after reset and engage, a second
-    silence trips again."""
-    import json as json_
+class _RawServer:
+    """A node on the twin (router), and a bare Zenoh session of a server that speaks the
+    keys by hand: no heartbeat thread, so a test decides when the server shows signs of life."""
 
-    from sim.controller.keys import Keys, encode_target
+    def __init__(self, cell, paper_model, paper_ik_model, server_timeout_s: float) -> None:
+        from sim.controller.keys import Keys
 
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    backend = MujocoBackend(cell, paper_model)
-    loop = ControlLoop(cell, backend, LoopConfig(watchdog_timeout_s=30.0), ik_model=paper_ik_model)
-    node = ControllerNode(
-        loop, NodeConfig(zenoh=ZenohConfig(mode="router", listen=(ep,)), server_timeout_s=2.0)
-    )
-    node.start()
-    raw = open_session(ZenohConfig(mode="client", connect=(ep,)))
-    keys = Keys("paper")
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        self.backend = MujocoBackend(cell, paper_model)
+        self.loop = ControlLoop(
+            cell, self.backend, LoopConfig(watchdog_timeout_s=30.0), ik_model=paper_ik_model
+        )
+        zc = ZenohConfig(mode="router", listen=(ep,))
+        self.node = ControllerNode(
+            self.loop, NodeConfig(zenoh=zc, server_timeout_s=server_timeout_s)
+        )
+        self.node.start()
+        self.raw = open_session(ZenohConfig(mode="client", connect=(ep,)))
+        self.keys = Keys("paper")
 
-    def command(op):
-        replies = list(raw.get(keys.command("c0"), payload=json_.dumps({"op": op}), timeout=5.0))
+    def target(self) -> None:
+        from sim.controller.keys import encode_target
+
+        home, down = np.array(HOME_TCP_M), np.array(DOWN_WXYZ)
+        self.raw.put(self.keys.target, encode_target(1, time.time(), home, down))
+
+    def command(self, op: str) -> dict:
+        payload = orjson.dumps({"op": op})
+        replies = list(self.raw.get(self.keys.command("c0"), payload=payload, timeout=5.0))
         assert replies and replies[0].ok is not None, op
         return orjson.loads(replies[0].ok.payload.to_bytes())
 
-    try:
-        raw.put(
-            keys.target, encode_target(1, time.time(), np.array(HOME_TCP_M), np.array(DOWN_WXYZ))
-        )
-        raw.put(keys.heartbeat, b"")  # the server is seen: from here on its silence counts
-        for cycle in range(2):
-            assert command("engage")["engaged"] is True
-            for _ in range(10):  # 3 s of commands only, past the 2 s timeout
-                time.sleep(0.3)
-                state = command("state")
-                assert state["engaged"] is True and state["fault"] is None, (cycle, state)
-            t0 = time.monotonic()
-            assert _wait_for(lambda: loop.snapshot().fault_code == "SERVER_SILENT"), cycle
-            assert time.monotonic() - t0 < 5.0 and not loop.snapshot().engaged
-            # The detail gives the silence: just past the 2 s timeout (the last command).
-            detail = loop.snapshot().fault
-            silent_s = float(detail.split("no heartbeat for ")[1].split(" s ")[0])
-            assert 2.0 <= silent_s < 4.0 and detail.endswith("(timeout 2.0 s)"), detail
-            assert command("reset")["fault"] is None
-    finally:
-        raw.close()
-        node.stop()
-        backend.close()
+    def close(self) -> None:
+        self.raw.close()
+        self.node.stop()
+        self.backend.close()
 
 
-def test_the_arms_stop_when_the_last_server_leaves(cell, paper_model, paper_ik_model):
-    """Liveliness: with two servers, one leaving changes nothing; the last one leaving stops
-    the arms at once (SERVER_SILENT, long before the heartbeat timeout)."""
-    import json as json_
+@pytest.fixture
+def raw_server(cell, paper_model, paper_ik_model):
+    """raw_server(server_timeout_s) -> a _RawServer, closed after the test."""
+    made = []
 
-    from sim.controller.keys import Keys, encode_target
+    def make(server_timeout_s: float) -> _RawServer:
+        made.append(_RawServer(cell, paper_model, paper_ik_model, server_timeout_s))
+        return made[-1]
 
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    backend = MujocoBackend(cell, paper_model)
-    loop = ControlLoop(cell, backend, LoopConfig(watchdog_timeout_s=30.0), ik_model=paper_ik_model)
-    node = ControllerNode(
-        loop, NodeConfig(zenoh=ZenohConfig(mode="router", listen=(ep,)), server_timeout_s=30.0)
-    )
-    node.start()
-    raw = open_session(ZenohConfig(mode="client", connect=(ep,)))
-    keys = Keys("paper")
-    try:
-        tokens = [raw.liveliness().declare_token(keys.alive_server(n)) for n in ("a", "b")]
-        assert _wait_for(lambda: len(node._servers) == 2), node._servers
-        raw.put(
-            keys.target, encode_target(1, time.time(), np.array(HOME_TCP_M), np.array(DOWN_WXYZ))
-        )
-        replies = list(
-            raw.get(keys.command("c0"), payload=json_.dumps({"op": "engage"}), timeout=5.0)
-        )
-        assert orjson.loads(replies[0].ok.payload.to_bytes())["engaged"] is True
-        tokens[0].undeclare()
-        assert _wait_for(lambda: len(node._servers) == 1)
-        time.sleep(0.3)
-        assert loop.snapshot().engaged and loop.snapshot().fault is None, loop.snapshot().fault
-        t0 = time.monotonic()
-        tokens[1].undeclare()
-        assert _wait_for(lambda: loop.snapshot().fault_code == "SERVER_SILENT", 5.0)
-        assert time.monotonic() - t0 < 5.0 and not loop.snapshot().engaged  # timeout: 30 s
-        assert loop.snapshot().fault == "server silent: the server left (liveliness)"
-    finally:
-        raw.close()
-        node.stop()
-        backend.close()
+    yield make
+    for server in made:
+        server.close()
 
 
 def test_the_state_keys_go_out_as_asked_and_the_percentiles_refresh(node_and_client):
@@ -562,38 +523,63 @@ def test_the_state_keys_go_out_as_asked_and_the_percentiles_refresh(node_and_cli
     assert p99[-1] is not None and len(set(p99[-20:])) > 1, p99[-20:]
 
 
-def test_a_server_that_appears_counts_as_alive_until_it_falls_silent(
-    cell, paper_model, paper_ik_model
-):
+def test_commands_count_as_the_servers_heartbeat_and_reset_rearms_the_trip(raw_server):
+    """A server that sends no heartbeats but commands every 0.3 s is alive (timeout 2 s);
+    once it falls silent the arms stop (SERVER_SILENT); after reset and engage, a second
+    silence trips again."""
+    server = raw_server(2.0)
+    loop = server.loop
+    server.target()
+    server.raw.put(server.keys.heartbeat, b"")  # the server is seen: its silence counts
+    for cycle in range(2):
+        assert server.command("engage")["engaged"] is True
+        for _ in range(10):  # 3 s of commands only, past the 2 s timeout
+            time.sleep(0.3)
+            state = server.command("state")
+            assert state["engaged"] is True and state["fault"] is None, (cycle, state)
+        t0 = time.monotonic()
+        assert _wait_for(lambda: loop.snapshot().fault_code == "SERVER_SILENT"), cycle
+        assert time.monotonic() - t0 < 5.0 and not loop.snapshot().engaged
+        # The detail gives the silence: just past the 2 s timeout (the last command).
+        detail = loop.snapshot().fault
+        silent_s = float(detail.split("no heartbeat for ")[1].split(" s ")[0])
+        assert 2.0 <= silent_s < 4.0 and detail.endswith("(timeout 2.0 s)"), detail
+        assert server.command("reset")["fault"] is None
+
+
+def test_the_arms_stop_when_the_last_server_leaves(raw_server):
+    """Liveliness: with two servers, one leaving changes nothing; the last one leaving stops
+    the arms at once (SERVER_SILENT, long before the heartbeat timeout)."""
+    server = raw_server(30.0)
+    node, loop = server.node, server.loop
+    tokens = [server.raw.liveliness().declare_token(server.keys.alive_server(n)) for n in "ab"]
+    assert _wait_for(lambda: len(node._servers) == 2), node._servers
+    server.target()
+    assert server.command("engage")["engaged"] is True
+    tokens[0].undeclare()
+    assert _wait_for(lambda: len(node._servers) == 1)
+    time.sleep(0.3)
+    assert loop.snapshot().engaged and loop.snapshot().fault is None, loop.snapshot().fault
+    t0 = time.monotonic()
+    tokens[1].undeclare()
+    assert _wait_for(lambda: loop.snapshot().fault_code == "SERVER_SILENT", 5.0)
+    assert time.monotonic() - t0 < 5.0 and not loop.snapshot().engaged  # timeout: 30 s
+    assert loop.snapshot().fault == "server silent: the server left (liveliness)"
+
+
+def test_a_server_that_appears_counts_as_alive_until_it_falls_silent(raw_server):
     """A server's liveliness token arriving is a sign of life like a heartbeat: engaged by a
     command at t = 0, a token at t = 1 s keeps the arms going past the 2 s timeout of that
     command; the silence after the token then stops them."""
-    import json as json_
-
-    from sim.controller.keys import Keys, encode_target
-
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    backend = MujocoBackend(cell, paper_model)
-    loop = ControlLoop(cell, backend, LoopConfig(watchdog_timeout_s=30.0), ik_model=paper_ik_model)
-    node = ControllerNode(
-        loop, NodeConfig(zenoh=ZenohConfig(mode="router", listen=(ep,)), server_timeout_s=2.0)
-    )
-    node.start()
-    raw = open_session(ZenohConfig(mode="client", connect=(ep,)))
-    keys = Keys("paper")
-    token = None
+    server = raw_server(2.0)
+    node, loop = server.node, server.loop
+    server.target()
+    server.raw.put(server.keys.heartbeat, b"")
+    assert server.command("engage")["engaged"] is True
+    t_engaged = time.monotonic()
+    time.sleep(1.0)
+    token = server.raw.liveliness().declare_token(server.keys.alive_server("late"))
     try:
-        raw.put(
-            keys.target, encode_target(1, time.time(), np.array(HOME_TCP_M), np.array(DOWN_WXYZ))
-        )
-        raw.put(keys.heartbeat, b"")
-        replies = list(
-            raw.get(keys.command("c0"), payload=json_.dumps({"op": "engage"}), timeout=5.0)
-        )
-        assert orjson.loads(replies[0].ok.payload.to_bytes())["engaged"] is True
-        t_engaged = time.monotonic()
-        time.sleep(1.0)
-        token = raw.liveliness().declare_token(keys.alive_server("late"))
         assert _wait_for(lambda: len(node._servers) == 1)
         t_token = time.monotonic()
         time.sleep(max(0.0, t_engaged + 2.5 - time.monotonic()))
@@ -602,8 +588,4 @@ def test_a_server_that_appears_counts_as_alive_until_it_falls_silent(
         assert _wait_for(lambda: loop.snapshot().fault_code == "SERVER_SILENT", 10.0)
         assert time.monotonic() - t_token >= 2.0 - 0.05
     finally:
-        if token is not None:
-            token.undeclare()
-        raw.close()
-        node.stop()
-        backend.close()
+        token.undeclare()
