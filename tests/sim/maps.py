@@ -52,3 +52,25 @@ def scaled_about(centre: np.ndarray, gain: float) -> AffineTestMap:
     """p -> centre + gain (p - centre): gradient `gain` everywhere."""
     c = np.asarray(centre, dtype=float)
     return AffineTestMap(gain * np.eye(3), c - gain * c)
+
+
+class NonFiniteBeyond(AffineTestMap):
+    """The identity that turns non-finite beyond y = y_max: its positions (a map gone bad
+    mid-run) or only its Jacobian (finite where it is finite: min det J = 1, so only the
+    `folds` flag of admission sees it)."""
+
+    def __init__(self, y_max: float, *, part: str = "position") -> None:
+        super().__init__(np.eye(3), np.zeros(3))
+        self.y_max, self.part = y_max, part
+
+    def _position(self, P: np.ndarray) -> np.ndarray:
+        out = super()._position(P)
+        if self.part == "position":
+            out[P[:, 1] > self.y_max] = np.nan
+        return out
+
+    def _jacobian(self, P: np.ndarray) -> np.ndarray:
+        J = super()._jacobian(P)
+        if self.part == "jacobian":
+            J[P[:, 1] > self.y_max] = np.nan
+        return J

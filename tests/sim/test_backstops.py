@@ -20,7 +20,7 @@ from sim.config import DOWN_WXYZ, EXP1_LEFT, HOME_TCP_M
 from sim.safety import SpeedLimiter
 from sim.zenoh_backend import STAMP_FORMAT, ZenohBackend, read_stamps
 from sim.zenoh_session import COMMAND_TOPIC, STATE_TOPIC, UR_JOINT_NAMES, ZenohConfig, open_session
-from tests.sim.maps import AffineTestMap
+from tests.sim.maps import NonFiniteBeyond
 from tests.sim.test_zenoh_backend import free_endpoint, wait_until
 
 DOWN = np.array(DOWN_WXYZ)
@@ -300,19 +300,6 @@ def test_a_broken_session_never_raises_into_the_control_loop(cell):
         backend.close()
 
 
-class _BrokenBeyond(AffineTestMap):
-    """The identity that turns non-finite beyond y = y_max (a map gone bad mid-run)."""
-
-    def __init__(self, y_max: float) -> None:
-        super().__init__(np.eye(3), np.zeros(3))
-        self.y_max = y_max
-
-    def _position(self, P: np.ndarray) -> np.ndarray:
-        out = super()._position(P)
-        out[P[:, 1] > self.y_max] = np.nan
-        return out
-
-
 def test_a_control_fault_zeroes_every_arm_in_the_tick_it_happens(cell, paper_ik_model):
     """A follower's map fails mid-run: in that very tick every arm gets zero (seen on the wire,
     before any further tick), and the loop then holds them stopped and disengaged."""
@@ -324,7 +311,7 @@ def test_a_control_fault_zeroes_every_arm_in_the_tick_it_happens(cell, paper_ik_
         loop = ControlLoop(
             cell, backend, LoopConfig(watchdog_timeout_s=30.0), ik_model=paper_ik_model
         )
-        loop.set_follower_map("right_arm", _BrokenBeyond(0.35), force=True)
+        loop.set_follower_map("right_arm", NonFiniteBeyond(0.35), force=True)
         start = np.array(EXP1_LEFT["blue"])  # y = 0.16
         loop.set_primary_target(start, DOWN)
         loop.engage()

@@ -28,7 +28,7 @@ from sim.config import (
 from sim.ik import IkSolver
 from tests.capabilities import os_allows_nice
 
-from .maps import AffineTestMap, scaled_about, shift
+from .maps import AffineTestMap, NonFiniteBeyond, scaled_about, shift
 
 DOWN = np.array(DOWN_WXYZ)
 HOME = np.array(HOME_TCP_M)
@@ -257,24 +257,10 @@ def test_map_admission(make_loop):
         loop.set_follower_map("no_arm", shift())
 
 
-class _NonFiniteBeyond(AffineTestMap):
-    """The identity whose Jacobian is non-finite beyond y = y_max: it does not fold where it
-    is finite (min det J = 1 > 0), so only the `folds` clause of admission sees it."""
-
-    def __init__(self, y_max: float) -> None:
-        super().__init__(np.eye(3), np.zeros(3))
-        self.y_max = y_max
-
-    def _jacobian(self, P: np.ndarray) -> np.ndarray:
-        J = super()._jacobian(P)
-        J[P[:, 1] > self.y_max] = np.nan
-        return J
-
-
 def test_map_admission_refuses_non_finite_jacobians_by_the_folds_clause_alone(make_loop):
     loop, _ = make_loop()
     box = loop.core.admission_box
-    m = _NonFiniteBeyond(float(box.lo_m[1] + box.hi_m[1]) / 2)
+    m = NonFiniteBeyond(float(box.lo_m[1] + box.hi_m[1]) / 2, part="jacobian")
     q = mapping.quality(m, box.lo_m, box.hi_m, spacing=loop.config.quality_spacing_m)
     assert q.folds and q.min_det == 1.0 and q.non_finite > 0
     with pytest.raises(
